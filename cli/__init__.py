@@ -1,0 +1,1 @@
+"""Command-line interface (installed as ``colmap_vggtgs.cli``)."""

@@ -1,0 +1,341 @@
+"""Settings: nested dataclasses whose defaults are the paper's values.
+
+``Settings.from_preset("fast")`` gives a named preset; ``settings.merged(dict)``
+applies overrides (from ``--config file.yaml`` or CLI flags) with validation;
+``settings.to_yaml()`` is what a run writes to ``OUT/config.yaml``.
+Each field's comment is its documentation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any, Optional
+
+from .errors import ConfigError
+
+
+@dataclass
+class InputSettings:
+    max_size: int = 640  # longest side of the working resolution (px); 0 keeps the input size
+    video_fps: Optional[float] = None  # decode videos at this rate (None: every frame)
+    stride: int = 1  # keep every n-th frame of a folder or video
+    max_frames: int = 0  # stop after this many frames (0: all)
+    allow_mixed_sizes: bool = False  # resize frames of other sizes to the first frame's size
+
+    def validate(self) -> None:
+        _check(self.max_size >= 0, "input.max_size must be >= 0")
+        _check(self.stride >= 1, "input.stride must be >= 1")
+        _check(self.video_fps is None or self.video_fps > 0, "input.video_fps must be > 0")
+        _check(self.max_frames >= 0, "input.max_frames must be >= 0")
+
+
+@dataclass
+class KeyframeSettings:
+    tau_disp: float = 30.0  # new keyframe when mean LK l1 displacement exceeds this (px at 640x480)
+    min_tracks: int = 10  # ... or when fewer valid tracks remain
+    reference_width: int = 640  # displacements are measured at this image width
+    max_corners: int = 400  # Shi-Tomasi corners tracked from each keyframe
+
+    def validate(self) -> None:
+        _check(self.tau_disp > 0, "keyframes.tau_disp must be > 0")
+        _check(self.min_tracks >= 1, "keyframes.min_tracks must be >= 1")
+
+
+@dataclass
+class WindowSettings:
+    size: int = 24  # S: new keyframes per submap window
+    overlap: int = 1  # O: keyframes shared with the previous window
+
+    def validate(self) -> None:
+        _check(self.size >= 2, "windows.size must be >= 2")
+        _check(self.overlap == 1, "windows.overlap must be 1 (the alignment uses one shared keyframe)")
+
+
+@dataclass
+class FrontendSettings:
+    kind: str = "auto"  # auto | vggt | colmap (auto: vggt when weights resolve, else colmap)
+    vggt_weights: Optional[str] = None  # path to model.pt / model.safetensors of facebook/VGGT-1B
+    vggt_chunk: int = 8  # frames per DPT head chunk
+    colmap_camera_model: str = "SIMPLE_RADIAL"  # shared camera model in the COLMAP frontend
+    colmap_max_features: int = 4096  # SIFT features per image
+    colmap_exhaustive: bool = True  # exhaustive matching inside each window (else sequential)
+
+    def validate(self) -> None:
+        _check(self.kind in ("auto", "vggt", "colmap", "synthetic"),
+               f"frontend.kind must be auto, vggt or colmap, got {self.kind!r}")
+        _check(self.colmap_camera_model in ("SIMPLE_RADIAL", "OPENCV", "SIMPLE_PINHOLE", "PINHOLE", "RADIAL"),
+               "frontend.colmap_camera_model must be a COLMAP model name")
+
+
+@dataclass
+class BASettings:
+    iterations: int = 550  # joint BA iterations per submap
+    lambda_dssim: float = 0.2  # DSSIM mixing weight in L_rgb
+    lambda_depth: float = 0.3  # depth-prior weight
+    lambda_iso: float = 10.0  # isotropy weight
+    tau_depth: float = 0.03  # relative-depth dead zone
+    c_max: float = 5.0  # cap of the median-normalised confidence
+    eps: float = 1e-6  # numerical stabiliser of the depth term
+    black_threshold: float = 0.02  # pixels darker than this in every channel are border, not image
+    init_stride: int = 8  # pixel stride of the Gaussian initialisation from depth
+    views_per_iter: int = 0  # frames rendered per iteration (0: all frames of the window)
+    s_k: float = 2.0  # range of k1, k2, k3 (k = s_k tanh(rho))
+    s_p: float = 0.05  # range of p1, p2
+    optimize_calibration: bool = True  # refine focal lengths and principal point
+    optimize_distortion: bool = True  # refine k1, k2, k3, p1, p2
+    optimize_exposure: bool = True  # per-frame affine exposure
+    exposure_stabilized: bool = False  # fix a_1 = b_1 = 0 (brightness reference)
+    lr_means: float = 1.6e-4  # times the scene extent
+    lr_quats: float = 1e-3
+    lr_scales: float = 5e-3
+    lr_opacities: float = 5e-2
+    lr_colors: float = 2.5e-3
+    lr_pose: float = 1e-3
+    lr_focal: float = 1e-3  # on log focal
+    lr_pp: float = 1e-1  # on the principal point (px)
+    lr_dist: float = 2e-3  # on rho
+    lr_exposure: float = 1e-2
+    weight_decay: float = 0.01  # AdamW weight decay (Gaussians only)
+    densify_from: int = 100  # first densification iteration
+    densify_until: int = 450  # last densification iteration
+    densify_every: int = 100
+    densify_grad_threshold: float = 2e-4  # mean image-space gradient norm (normalised coords)
+    prune_opacity: float = 0.005
+    max_gaussians: int = 400_000
+    sh_degree: int = 0  # SH degree of the colours (0: view-independent DC only)
+
+    def validate(self) -> None:
+        _check(self.iterations >= 0, "ba.iterations must be >= 0")
+        _check(0.0 <= self.lambda_dssim <= 1.0, "ba.lambda_dssim must be in [0, 1]")
+        _check(self.init_stride >= 1, "ba.init_stride must be >= 1")
+        _check(self.s_k > 0 and self.s_p > 0, "ba.s_k and ba.s_p must be > 0")
+        _check(self.sh_degree in (0, 1, 2, 3), "ba.sh_degree must be 0..3")
+
+
+@dataclass
+class GNASettings:
+    enabled: bool = True  # refine consecutive-submap scale with Gaussian-native alignment
+    min_opacity: float = 0.3  # keep Gaussians at least this opaque
+    max_gaussians: int = 4000  # subsample each side to at most this many
+    scale_quantile: float = 0.95  # drop Gaussians whose extent exceeds this quantile
+    k_neighbors: int = 8  # nearest reference centres per source Gaussian
+    eps: float = 1e-4  # covariance stabiliser (normalised units^2)
+    tau_schedule: tuple = (0.3, 0.1, 0.03)  # annealed bandwidths (normalised units)
+    lambda_det: float = 0.5  # weight of the log-determinant term
+    lambda_sp: float = 0.1  # weight of the spacing prior
+    max_log_scale_step: float = 0.3  # |u - log s0| bound for sequential alignment
+    iterations_per_stage: int = 40
+
+    def validate(self) -> None:
+        _check(self.k_neighbors >= 1, "gna.k_neighbors must be >= 1")
+        _check(len(self.tau_schedule) >= 1, "gna.tau_schedule needs at least one bandwidth")
+
+
+@dataclass
+class LoopSettings:
+    enabled: bool = True
+    tau_r: float = 1.05  # retrieval distance threshold
+    tau_L: float = 1000.0  # accept only if the GNA loss is at most this
+    tau_s: float = 0.20  # ... and |log(s*/s0)| at most this
+    max_rotation_deg: float = 90.0  # reject bridges that disagree more with the sequential chain
+    min_submap_gap: int = 2  # never match against the immediate predecessor
+
+    def validate(self) -> None:
+        _check(self.tau_s > 0 and self.tau_L > 0, "loops.tau_s and loops.tau_L must be > 0")
+        _check(self.min_submap_gap >= 2, "loops.min_submap_gap must be >= 2")
+
+
+@dataclass
+class PoseGraphSettings:
+    prior_weight: float = 1e6  # strong prior on the first node
+    loop_huber: float = 0.1  # robust loss scale on loop edges
+    max_iterations: int = 100
+
+
+@dataclass
+class TrackingSettings:
+    enabled: bool = True  # estimate every non-keyframe's pose (else interpolate)
+    iterations: int = 90  # SE(3) refinement iterations per frame
+    lr_pose: float = 2e-3
+    batch_size: int = 16  # frames per render call
+
+
+@dataclass
+class ExportSettings:
+    camera_model: str = "OPENCV"  # OPENCV (k3 held at 0) or FULL_OPENCV (keeps k3)
+    text: bool = False  # also write the COLMAP model as text
+    copy_images: bool = False  # copy frames into OUT/images instead of linking
+    per_submap_cameras: bool = False  # one COLMAP camera per submap instead of one shared
+    undistorted: bool = True  # write OUT/undistorted for the original 3DGS code
+    max_points: int = 100_000  # cap on points3D
+    min_point_opacity: float = 0.5
+    final_calibration_iterations: int = 200  # joint calibration over all keyframes
+
+    def validate(self) -> None:
+        _check(self.camera_model in ("OPENCV", "FULL_OPENCV"),
+               f"export.camera_model must be OPENCV or FULL_OPENCV, got {self.camera_model!r}")
+
+
+@dataclass
+class Settings:
+    """All settings of a run. Defaults are the paper's; see presets for others."""
+
+    preset: str = "default"
+    device: str = "auto"  # auto | cpu | cuda
+    seed: int = 0
+    input: InputSettings = field(default_factory=InputSettings)
+    keyframes: KeyframeSettings = field(default_factory=KeyframeSettings)
+    windows: WindowSettings = field(default_factory=WindowSettings)
+    frontend: FrontendSettings = field(default_factory=FrontendSettings)
+    ba: BASettings = field(default_factory=BASettings)
+    gna: GNASettings = field(default_factory=GNASettings)
+    loops: LoopSettings = field(default_factory=LoopSettings)
+    pose_graph: PoseGraphSettings = field(default_factory=PoseGraphSettings)
+    tracking: TrackingSettings = field(default_factory=TrackingSettings)
+    export: ExportSettings = field(default_factory=ExportSettings)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        _check(self.device in ("auto", "cpu", "cuda") or self.device.startswith("cuda:"),
+               f"device must be auto, cpu or cuda, got {self.device!r}")
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if is_dataclass(v) and hasattr(v, "validate"):
+                v.validate()
+
+    # -- construction ---------------------------------------------------------
+    @classmethod
+    def from_preset(cls, name: str = "default") -> "Settings":
+        if name not in PRESETS:
+            raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+        s = cls()
+        s = s.merged(PRESETS[name])
+        s.preset = name
+        return s
+
+    def merged(self, overrides: dict[str, Any]) -> "Settings":
+        """A copy with nested overrides applied, e.g. ``{"ba": {"iterations": 100}}``."""
+        d = self.to_dict()
+        _deep_update(d, overrides, path="")
+        return Settings.from_dict(d)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Settings":
+        return _build(cls, d, "")
+
+    @classmethod
+    def from_yaml(cls, path: str | Path, base: Optional["Settings"] = None) -> "Settings":
+        import yaml
+
+        try:
+            data = yaml.safe_load(Path(path).read_text()) or {}
+        except OSError as e:
+            raise ConfigError(f"cannot read config file {path}: {e.strerror}") from e
+        except yaml.YAMLError as e:
+            raise ConfigError(f"config file {path} is not valid YAML: {e}") from e
+        if not isinstance(data, dict):
+            raise ConfigError(f"config file {path} must hold a mapping, found {type(data).__name__}")
+        base = base or cls.from_preset(data.get("preset", "default"))
+        return base.merged(data)
+
+    def to_dict(self) -> dict[str, Any]:
+        return _to_plain(dataclasses.asdict(self))
+
+    def to_yaml(self) -> str:
+        import yaml
+
+        return yaml.safe_dump(self.to_dict(), sort_keys=False)
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "fast": {
+        "input": {"max_size": 512},
+        "ba": {"iterations": 200, "init_stride": 10, "densify_from": 60, "densify_until": 160,
+               "densify_every": 50},
+        "tracking": {"iterations": 40},
+        "export": {"final_calibration_iterations": 80},
+    },
+    "accurate": {
+        "ba": {"iterations": 1000, "init_stride": 4, "densify_until": 850},
+        "tracking": {"iterations": 150},
+        "export": {"final_calibration_iterations": 400},
+    },
+}
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ConfigError(msg)
+
+
+def _to_plain(v):
+    if isinstance(v, dict):
+        return {k: _to_plain(x) for k, x in v.items()}
+    if isinstance(v, tuple):
+        return [_to_plain(x) for x in v]
+    return v
+
+
+def _deep_update(d: dict, upd: dict, path: str) -> None:
+    for k, v in upd.items():
+        key = f"{path}{k}"
+        if k not in d:
+            raise ConfigError(f"unknown setting {key!r}")
+        if isinstance(d[k], dict):
+            if not isinstance(v, dict):
+                raise ConfigError(f"setting {key!r} is a section; expected a mapping, got {v!r}")
+            _deep_update(d[k], v, key + ".")
+        else:
+            d[k] = v
+
+
+def _build(cls, d: dict, path: str):
+    kwargs = {}
+    names = {f.name: f for f in fields(cls)}
+    for k, v in d.items():
+        if k not in names:
+            raise ConfigError(f"unknown setting {path + k!r}")
+        f = names[k]
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        if is_dataclass(default):
+            if not isinstance(v, dict):
+                raise ConfigError(f"setting {path + k!r} is a section; expected a mapping")
+            kwargs[k] = _build(type(default), v, path + k + ".")
+        else:
+            kwargs[k] = _coerce(v, default, path + k)
+    try:
+        obj = cls(**kwargs)
+    except TypeError as e:
+        raise ConfigError(f"bad settings for {path or 'root'}: {e}") from e
+    if path and hasattr(obj, "validate"):
+        obj.validate()
+    return obj
+
+
+def _coerce(v, default, key: str):
+    if default is None or v is None:
+        return v
+    if isinstance(default, bool):
+        if not isinstance(v, bool):
+            raise ConfigError(f"setting {key!r} must be true or false, got {v!r}")
+        return v
+    if isinstance(default, int):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or int(v) != v:
+            raise ConfigError(f"setting {key!r} must be an integer, got {v!r}")
+        return int(v)
+    if isinstance(default, float):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ConfigError(f"setting {key!r} must be a number, got {v!r}")
+        return float(v)
+    if isinstance(default, tuple):
+        if not isinstance(v, (list, tuple)):
+            raise ConfigError(f"setting {key!r} must be a list, got {v!r}")
+        return tuple(v)
+    if isinstance(default, str) and not isinstance(v, str):
+        raise ConfigError(f"setting {key!r} must be a string, got {v!r}")
+    return v

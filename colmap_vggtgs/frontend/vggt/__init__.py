@@ -1,0 +1,1 @@
+"""VGGT network (checkpoint-compatible re-implementation)."""

@@ -1,0 +1,1 @@
+"""Exporters to COLMAP, 3DGS PLY, trajectories and reports (installed as ``colmap_vggtgs.exporters``)."""
