@@ -1,0 +1,229 @@
+"""The ``colmap-vggtgs`` command.
+
+Thin by design: parse arguments, build settings, call the library, and turn
+known errors into one line on stderr with a non-zero exit code. Heavy modules
+are imported inside the command functions so ``--help`` is instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import errno
+import logging
+import sys
+from pathlib import Path
+from typing import Optional, Sequence
+
+log = logging.getLogger("colmap_vggtgs")
+
+
+def _add_settings_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("settings")
+    g.add_argument("--preset", choices=["fast", "default", "accurate"], default=None,
+                   help="named settings preset (default: default)")
+    g.add_argument("--config", type=Path, help="YAML file of setting overrides, e.g. 'ba: {iterations: 300}'")
+    g.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None,
+                   help="where to compute (auto: CUDA when available, with CPU-appropriate settings otherwise)")
+    g.add_argument("--max-size", type=int, help="longest side of the working resolution in pixels (0: input size)")
+    g.add_argument("--seed", type=int, help="random seed")
+    g.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override one setting, e.g. --set ba.iterations=300 (repeatable)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="colmap-vggtgs",
+        description="Uncalibrated VGGT-GS SLAM for the COLMAP toolchain: photos or a video in, "
+                    "a COLMAP sparse model with OPENCV calibration plus 3D Gaussian Splatting PLYs out.",
+    )
+    p.add_argument("--version", action="store_true", help="print the version and exit")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    r = sub.add_parser("reconstruct", help="reconstruct a folder of images, a TUM sequence or a video",
+                       description="Run VGGT-GS SLAM on IMAGES (folder, TUM folder with rgb.txt, or video file) "
+                                   "and write a COLMAP model, 3DGS PLY and reports into OUT.")
+    r.add_argument("images", type=Path, help="image folder, TUM sequence folder, or video file")
+    r.add_argument("out", type=Path, help="output run folder")
+    r.add_argument("--overwrite", action="store_true", help="replace an existing run in OUT")
+    r.add_argument("--resume", action="store_true", help="continue an interrupted run in OUT")
+    r.add_argument("--frontend", choices=["auto", "vggt", "colmap"], help="prior provider (default auto)")
+    r.add_argument("--vggt-weights", type=Path, help="VGGT-1B checkpoint (model.pt or model.safetensors)")
+    r.add_argument("--camera-model", choices=["OPENCV", "FULL_OPENCV"],
+                   help="exported COLMAP camera model (OPENCV: gsplat/nerfstudio; FULL_OPENCV keeps k3)")
+    r.add_argument("--per-submap-cameras", action="store_true", help="one COLMAP camera per submap")
+    r.add_argument("--text", action="store_true", help="also write the COLMAP model as text")
+    r.add_argument("--copy-images", action="store_true", help="copy frames into OUT/images instead of linking")
+    r.add_argument("--video-fps", type=float, help="decode a video at this frame rate")
+    r.add_argument("--stride", type=int, help="keep every n-th frame")
+    r.add_argument("--max-frames", type=int, help="use at most this many frames")
+    r.add_argument("--allow-mixed-sizes", action="store_true",
+                   help="resize frames whose size differs from the first frame's instead of failing")
+    r.add_argument("--no-undistorted", action="store_true", help="skip OUT/undistorted")
+    r.add_argument("--workers", type=int, default=1, help="parallel submap workers (Ray; 1: in process)")
+    r.add_argument("--ray-address", help="address of an existing Ray cluster")
+    r.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    r.add_argument("-v", "--verbose", action="store_true", help="debug logging on the console")
+    _add_settings_args(r)
+
+    e = sub.add_parser("evaluate", help="ATE/RPE and calibration error against ground truth",
+                       description="Evaluate OUT/trajectory.tum (and the exported calibration) against ground truth.")
+    e.add_argument("out", type=Path, help="run folder written by reconstruct")
+    e.add_argument("--gt", type=Path, required=True, help="ground-truth trajectory in TUM format (camera-to-world)")
+    e.add_argument("--gt-calib", type=Path, help='ground-truth calibration JSON {"model","width","height","params","convention"}')
+    e.add_argument("--gt-timestamps", choices=["stamp", "index"], default="stamp",
+                   help="associate by nearest timestamp within 20 ms (stamp) or by frame index")
+    e.add_argument("--align", choices=["sim3", "se3"], default="sim3", help="trajectory alignment (default sim3)")
+    e.add_argument("--delta", type=int, default=1, help="RPE frame delta")
+
+    c = sub.add_parser("compare", help="compare the run against COLMAP's own SfM on the same frames",
+                       description="Run pycolmap SfM on the same frames and compare calibration and poses.")
+    c.add_argument("out", type=Path, help="run folder written by reconstruct")
+    c.add_argument("--colmap", action="store_true", required=True, help="compare against pycolmap SfM")
+    c.add_argument("--images", type=Path, help="input frames (default: the run's input)")
+    c.add_argument("--gt", type=Path, help="ground-truth trajectory (TUM) to score both")
+    c.add_argument("--gt-calib", type=Path, help="ground-truth calibration JSON to score both")
+    c.add_argument("--gt-timestamps", choices=["stamp", "index"], default="stamp")
+    return p
+
+
+def _settings_from_args(args):
+    from colmap_vggtgs.config import Settings
+
+    s = Settings.from_preset(args.preset or "default")
+    if args.config is not None:
+        s = Settings.from_yaml(args.config, base=s if args.preset else None)
+    ov: dict = {}
+
+    def put(section: Optional[str], key: str, value) -> None:
+        if value is None:
+            return
+        (ov.setdefault(section, {}) if section else ov)[key] = value
+
+    put(None, "device", args.device)
+    put(None, "seed", args.seed)
+    put("input", "max_size", args.max_size)
+    if args.command == "reconstruct":
+        put("input", "video_fps", args.video_fps)
+        put("input", "stride", args.stride)
+        put("input", "max_frames", args.max_frames)
+        if args.allow_mixed_sizes:
+            put("input", "allow_mixed_sizes", True)
+        put("frontend", "kind", args.frontend)
+        put("frontend", "vggt_weights", str(args.vggt_weights) if args.vggt_weights else None)
+        put("export", "camera_model", args.camera_model)
+        if args.text:
+            put("export", "text", True)
+        if args.copy_images:
+            put("export", "copy_images", True)
+        if args.per_submap_cameras:
+            put("export", "per_submap_cameras", True)
+        if args.no_undistorted:
+            put("export", "undistorted", False)
+    for item in args.set:
+        key, sep, raw = item.partition("=")
+        if not sep or "." not in key:
+            from colmap_vggtgs.errors import ConfigError
+
+            raise ConfigError(f"--set expects SECTION.KEY=VALUE, got {item!r}")
+        import yaml
+
+        section, _, name = key.partition(".")
+        ov.setdefault(section, {})[name] = yaml.safe_load(raw)
+    user_keys = {(sec, k) for sec, v in ov.items() if isinstance(v, dict) for k in v}
+    return s.merged(ov), user_keys
+
+
+def _setup_console_logging(verbose: bool) -> None:
+    root = logging.getLogger("colmap_vggtgs")
+    root.setLevel(logging.DEBUG)
+    for h in list(root.handlers):
+        if getattr(h, "_colmap_vggtgs_console", False):
+            root.removeHandler(h)
+
+    class _Below(logging.Filter):
+        def filter(self, record):
+            return record.levelno < logging.WARNING
+
+    out = logging.StreamHandler(sys.stdout)
+    out.setLevel(logging.DEBUG if verbose else logging.INFO)
+    out.addFilter(_Below())
+    out.setFormatter(logging.Formatter("%(message)s"))
+    err = logging.StreamHandler(sys.stderr)
+    err.setLevel(logging.WARNING)
+    err.setFormatter(logging.Formatter("warning: %(message)s"))
+    for h in (out, err):
+        h._colmap_vggtgs_console = True  # type: ignore[attr-defined]
+        root.addHandler(h)
+    root.propagate = False
+
+
+def _cmd_reconstruct(args) -> int:
+    from colmap_vggtgs.pipeline import reconstruct
+
+    settings, user_keys = _settings_from_args(args)
+    if args.overwrite and args.resume:
+        from colmap_vggtgs.errors import InputError
+
+        raise InputError("--overwrite and --resume exclude each other: choose one")
+    result = reconstruct(args.images, args.out, settings, overwrite=args.overwrite, resume=args.resume,
+                         progress=not args.quiet, user_keys=user_keys, workers=args.workers,
+                         ray_address=args.ray_address)
+    print(result.summary_table)
+    return 0
+
+
+def _cmd_evaluate(args) -> int:
+    from colmap_vggtgs.eval.evaluate import evaluate
+
+    evaluate(args.out, args.gt, gt_calib=args.gt_calib, gt_timestamps=args.gt_timestamps,
+             delta=args.delta, align=args.align)
+    return 0
+
+
+def _cmd_compare(args) -> int:
+    from colmap_vggtgs.exporters.compare import compare_with_colmap
+
+    compare_with_colmap(args.out, images_dir=args.images, gt=args.gt, gt_calib=args.gt_calib,
+                        gt_timestamps=args.gt_timestamps)
+    return 0
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.version:
+        from colmap_vggtgs import __version__
+
+        print(f"colmap-vggtgs {__version__}")
+        return 0
+    if not args.command:
+        parser.print_help()
+        return 2
+    _setup_console_logging(getattr(args, "verbose", False))
+    from colmap_vggtgs.errors import ColmapVggtgsError
+
+    try:
+        return {"reconstruct": _cmd_reconstruct, "evaluate": _cmd_evaluate, "compare": _cmd_compare}[args.command](args)
+    except ColmapVggtgsError as e:
+        print(f"error: {_one_line(str(e))}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        print("error: interrupted; rerun with --resume to continue", file=sys.stderr)
+        return 130
+    except OSError as e:
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+            print(f"error: no space left on the device while writing {e.filename or 'the outputs'}; "
+                  "free some space and rerun with --resume", file=sys.stderr)
+            return 2
+        if e.errno in (errno.EACCES, errno.EROFS, errno.EPERM):
+            print(f"error: cannot write {e.filename}: {e.strerror}", file=sys.stderr)
+            return 2
+        raise
+
+
+def _one_line(msg: str) -> str:
+    return " ".join(msg.split())
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

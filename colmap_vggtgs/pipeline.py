@@ -1,0 +1,291 @@
+"""Wires the stages together; owns the run folder and resume.
+
+Each stage is one entry function in its own module; this file only passes
+results from one to the next (STYLE.md habit 1) and decides what to skip when
+resuming from ``OUT/submaps/NNN``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+import numpy as np
+
+from . import runfolder
+from .camera import Camera
+from .config import Settings
+from .errors import ColmapVggtgsError, FrontendError, InputError, OptimizationError
+from .geometry import Sim3
+from .types import Frame, SubmapResult
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RunResult:
+    out_dir: Path
+    summary: dict[str, Any]
+    summary_table: str
+
+
+@dataclass
+class _Timer:
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @contextmanager
+    def stage(self, name: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
+
+
+def resolve_device(name: str):
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError("--device cuda was requested but no CUDA device is available; use --device cpu or auto")
+    return torch.device(name)
+
+
+# CPU-appropriate settings applied by --device auto on a machine without a GPU,
+# for every key the user did not set explicitly.
+CPU_AUTO = {
+    "input": {"max_size": 320},
+    "ba": {"iterations": 160, "views_per_iter": 4, "init_stride": 4, "densify_from": 40, "densify_until": 120,
+           "densify_every": 40},
+    "tracking": {"iterations": 30, "batch_size": 8},
+    "export": {"final_calibration_iterations": 60},
+}
+
+
+def adapt_settings_for_cpu(settings: Settings, user_keys: set[tuple[str, str]]) -> Settings:
+    ov: dict[str, dict] = {}
+    for section, values in CPU_AUTO.items():
+        for k, v in values.items():
+            if (section, k) not in user_keys:
+                ov.setdefault(section, {})[k] = v
+    if not ov:
+        return settings
+    log.info("no GPU found: --device auto uses CPU settings %s (override any with --set or --config)",
+             ", ".join(f"{s}.{k}={v}" for s, d in ov.items() for k, v in d.items()))
+    return settings.merged(ov)
+
+
+def _progress(enabled: bool, total: int, desc: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="it", disable=not enabled, leave=False, dynamic_ncols=True,
+                mininterval=0.5)
+
+
+def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrite: bool = False,
+                resume: bool = False, progress: bool = True, user_keys: Optional[set] = None,
+                workers: int = 1, ray_address: Optional[str] = None) -> RunResult:
+    """Run the whole pipeline on ``input_path`` and write the run folder ``out_dir``."""
+    import torch
+
+    input_path = Path(input_path)
+    out_dir = Path(out_dir)
+    if not input_path.exists():
+        raise InputError(f"input {input_path} does not exist")
+    timer = _Timer()
+    t_start = time.perf_counter()
+    state = runfolder.prepare(out_dir, input_path, overwrite=overwrite, resume=resume)
+    file_handler = _attach_run_log(out_dir)
+    try:
+        device = resolve_device(settings.device)
+        if settings.device == "auto" and device.type == "cpu":
+            settings = adapt_settings_for_cpu(settings, user_keys or set())
+        if state.get("settings_hash") and resume:
+            log.info("resuming the run in %s", out_dir)
+        torch.manual_seed(settings.seed)
+        np.random.seed(settings.seed)
+        runfolder.write_text_atomic(out_dir / "config.yaml", settings.to_yaml())
+        runfolder.update_state(out_dir, input=str(input_path.resolve()), complete=False, stage="frames",
+                               device=str(device))
+
+        # 1. frames --------------------------------------------------------------------------
+        from .io import read_frames
+
+        with timer.stage("read_frames"):
+            source = read_frames(input_path, settings.input)
+        frames: list[Frame] = source.frames
+        log.info("%d frames from %s at working resolution %dx%d", len(frames), input_path, *source.size)
+
+        # 2. keyframes and windows ---------------------------------------------------------
+        from .keyframes import select_keyframes
+        from .submaps import make_windows
+
+        kf_path = out_dir / "keyframes.json"
+        kf_state = _load_json(kf_path) if resume else None
+        if kf_state and kf_state.get("num_frames") == len(frames):
+            keyframes, windows = kf_state["keyframes"], kf_state["windows"]
+            log.info("resume: %d keyframes and %d windows from %s", len(keyframes), len(windows), kf_path)
+        else:
+            with timer.stage("keyframes"):
+                with _progress(progress, len(frames), "keyframes") as bar:
+                    keyframes = select_keyframes(frames, source.load, settings.keyframes, progress=bar.update)
+            if len(keyframes) < 2:
+                raise InputError(f"fewer than two usable keyframes ({len(keyframes)}) in {len(frames)} frames: "
+                                 "the camera must move; give more frames or a video with motion")
+            windows = make_windows(keyframes, settings.windows)
+            runfolder.write_json_atomic(kf_path, {"num_frames": len(frames), "keyframes": keyframes,
+                                                  "windows": windows})
+        log.info("%d keyframes in %d windows", len(keyframes), len(windows))
+        runfolder.update_state(out_dir, stage="submaps", num_frames=len(frames), num_keyframes=len(keyframes),
+                               num_windows=len(windows))
+
+        # 3. priors + submap BA ----------------------------------------------------------------
+        submaps, events = _run_submaps(frames, source, windows, settings, device, out_dir, resume, progress,
+                                       timer, workers=workers, ray_address=ray_address)
+        if not submaps:
+            raise OptimizationError("no window could be reconstructed (see run.log): "
+                                    "the frontend failed on every window")
+
+        # 4. alignment, loops, pose graph -----------------------------------------------------
+        runfolder.update_state(out_dir, stage="alignment")
+        with timer.stage("alignment"):
+            world_from_submap, align_report = _align_submaps(submaps, source, settings, device, progress)
+
+        # 5. every-frame poses ------------------------------------------------------------------
+        runfolder.update_state(out_dir, stage="tracking")
+        with timer.stage("tracking"):
+            cam_from_world, kf_cam_from_world, kf_indices = _all_frame_poses(
+                frames, source, submaps, world_from_submap, settings, device, progress)
+
+        # 6. export --------------------------------------------------------------------------
+        runfolder.update_state(out_dir, stage="export")
+        with timer.stage("export"):
+            summary = _export(out_dir, input_path, frames, source, submaps, world_from_submap, cam_from_world,
+                              kf_indices, kf_cam_from_world, settings, events, align_report, timer,
+                              time.perf_counter() - t_start, device)
+        runfolder.mark_complete(out_dir)
+        from .exporters.report import format_summary_table
+
+        return RunResult(out_dir, summary, format_summary_table(summary))
+    finally:
+        logging.getLogger("colmap_vggtgs").removeHandler(file_handler)
+        file_handler.close()
+
+
+# ---------------------------------------------------------------------------------------------
+def _attach_run_log(out_dir: Path) -> logging.Handler:
+    h = logging.FileHandler(out_dir / "run.log", mode="a", encoding="utf-8")
+    h.setLevel(logging.DEBUG)
+    h.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger("colmap_vggtgs")
+    root.addHandler(h)
+    if root.level == logging.NOTSET or root.level > logging.DEBUG:
+        root.setLevel(logging.DEBUG)
+    return h
+
+
+def _load_json(path: Path):
+    import json
+
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: Path, resume: bool,
+                 progress: bool, timer: _Timer, workers: int = 1, ray_address=None):
+    from .frontend import make_frontend
+    from .mapping import run_submap_ba
+    from .mapping.store import load_submap, save_submap
+
+    submaps: list[SubmapResult] = []
+    events: list[dict] = []
+    frontend = None
+    sub_root = out_dir / "submaps"
+    sub_root.mkdir(exist_ok=True)
+    for wi, window in enumerate(windows):
+        folder = sub_root / f"{wi:03d}"
+        if resume and (folder / "COMPLETE").exists():
+            try:
+                res = load_submap(folder)
+                submaps.append(res)
+                log.info("resume: submap %d loaded from %s", wi, folder)
+                continue
+            except Exception as e:  # a damaged folder is recomputed, not fatal
+                log.warning("submap %d in %s could not be loaded (%s); recomputing it", wi, folder, e)
+        if frontend is None:
+            with timer.stage("frontend_init"):
+                frontend = make_frontend(settings.frontend, device)
+            log.info("frontend: %s", frontend.name)
+        wframes = [frames[i] for i in window]
+        with timer.stage("load_images"):
+            images = np.stack([source.load(f) for f in wframes])
+        log.info("window %d/%d: %d keyframes (frames %d..%d)", wi + 1, len(windows), len(window),
+                 window[0], window[-1])
+        try:
+            with timer.stage("frontend"):
+                prior = frontend.infer(wframes, images)
+        except FrontendError as e:
+            log.warning("window %d: frontend failed (%s); its frames become non-keyframes", wi, e)
+            events.append({"window": wi, "kind": "frontend_failure", "message": str(e)})
+            continue
+        with timer.stage("ba"):
+            with _progress(progress, settings.ba.iterations, f"BA {wi + 1}/{len(windows)}") as bar:
+                try:
+                    res = run_submap_ba(prior, settings.ba, device, index=wi, progress=bar.update)
+                except OptimizationError as e:
+                    log.warning("window %d: bundle adjustment failed (%s); skipped", wi, e)
+                    events.append({"window": wi, "kind": "ba_failure", "message": str(e)})
+                    continue
+        if res.status != "ok":
+            log.warning("window %d is degenerate: %s", wi, res.message)
+            events.append({"window": wi, "kind": res.status, "message": res.message})
+        save_submap(res, folder)
+        submaps.append(res)
+        runfolder.update_state(out_dir, submaps_done=len(submaps), last_window=wi)
+        if os.environ.get("COLMAP_VGGTGS_TEST_EXIT_AFTER_SUBMAP") == str(wi):
+            # Test hook for the kill-and-resume test: die like a killed process would.
+            log.warning("test hook: exiting hard after submap %d", wi)
+            os._exit(137)
+    return submaps, events
+
+
+def _align_submaps(submaps: list[SubmapResult], source, settings: Settings, device, progress: bool):
+    """world_from_submap for every submap: sequential GNA edges + verified loops + pose graph."""
+    from .globalmap import align_sequence
+
+    return align_sequence(submaps, source, settings, device)
+
+
+def _all_frame_poses(frames, source, submaps, world_from_submap, settings: Settings, device, progress: bool):
+    """cam_from_world [N, 4, 4] for every frame, plus keyframe poses (each keyframe once)."""
+    kf_pose: dict[int, np.ndarray] = {}
+    for res, G in zip(submaps, world_from_submap):
+        T = G.transform_cam_from_world(res.cam_from_world)
+        for fi, pose in zip(res.frame_indices, T):
+            kf_pose.setdefault(int(fi), pose)  # the overlap keyframe keeps its earlier submap's pose
+    kf_indices = sorted(kf_pose)
+    from .tracking import track_frames
+
+    with _progress(progress, len(frames) - len(kf_indices), "tracking") as bar:
+        cam_from_world = track_frames(frames, source.load, kf_pose, submaps, world_from_submap,
+                                      settings.tracking, device, progress=bar.update)
+    kf_cfw = np.stack([kf_pose[i] for i in kf_indices])
+    return cam_from_world, kf_cfw, kf_indices
+
+
+def _export(out_dir, input_path, frames, source, submaps, world_from_submap, cam_from_world, kf_indices,
+            kf_cam_from_world, settings: Settings, events, align_report, timer: _Timer, elapsed: float, device):
+    from .finalize import export_run
+
+    return export_run(out_dir=out_dir, input_path=input_path, frames=frames, load_image=source.load,
+                      submaps=submaps, world_from_submap=world_from_submap, cam_from_world=cam_from_world,
+                      keyframe_indices=kf_indices, settings=settings, events=events, align_report=align_report,
+                      timings=timer.timings, elapsed=elapsed, device=str(device))

@@ -1,0 +1,49 @@
+"""Settings: paper defaults, presets, YAML overrides and validation."""
+
+import pytest
+
+from colmap_vggtgs.config import Settings
+from colmap_vggtgs.errors import ConfigError
+
+
+def test_paper_defaults():
+    s = Settings()
+    assert s.keyframes.tau_disp == 30.0 and s.keyframes.min_tracks == 10
+    assert (s.windows.size, s.windows.overlap) == (24, 1)
+    assert s.ba.iterations == 550 and s.ba.lambda_depth == 0.3 and s.ba.lambda_iso == 10.0
+    assert s.ba.tau_depth == 0.03 and s.ba.c_max == 5.0 and (s.ba.s_k, s.ba.s_p) == (2.0, 0.05)
+    assert s.loops.tau_L == 1000.0 and s.loops.tau_s == 0.20 and s.loops.max_rotation_deg == 90.0
+    assert s.tracking.iterations == 90
+
+
+def test_presets_and_yaml_round_trip(tmp_path):
+    fast = Settings.from_preset("fast")
+    assert fast.ba.iterations < Settings().ba.iterations < Settings.from_preset("accurate").ba.iterations
+    p = tmp_path / "c.yaml"
+    p.write_text(fast.to_yaml())
+    again = Settings.from_yaml(p)
+    assert again.to_dict() == fast.to_dict()
+    p.write_text("ba:\n  iterations: 77\n")
+    assert Settings.from_yaml(p).ba.iterations == 77
+
+
+@pytest.mark.parametrize("override,match", [
+    ({"ba": {"iterationz": 3}}, "unknown setting 'ba.iterationz'"),
+    ({"ba": {"iterations": -1}}, "ba.iterations"),
+    ({"ba": {"iterations": "many"}}, "integer"),
+    ({"device": "tpu"}, "device"),
+    ({"export": {"camera_model": "PINHOLE"}}, "camera_model"),
+    ({"ba": 3}, "section"),
+])
+def test_invalid_settings_are_rejected_with_the_key(override, match):
+    with pytest.raises(ConfigError, match=match):
+        Settings().merged(override)
+
+
+def test_unknown_preset_and_bad_yaml(tmp_path):
+    with pytest.raises(ConfigError, match="unknown preset"):
+        Settings.from_preset("ultra")
+    p = tmp_path / "bad.yaml"
+    p.write_text("ba: [1, 2\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        Settings.from_yaml(p)
