@@ -8,7 +8,6 @@ resuming from ``OUT/submaps/NNN``.
 from __future__ import annotations
 
 import logging
-import os
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -81,17 +80,46 @@ def adapt_settings_for_cpu(settings: Settings, user_keys: set[tuple[str, str]]) 
     return settings.merged(ov)
 
 
-def _progress(enabled: bool, total: int, desc: str):
-    from tqdm import tqdm
+class _Progress:
+    """A tqdm bar that stages call as ``update(n)`` (increment) or ``update(done, total)``."""
 
-    return tqdm(total=total, desc=desc, unit="it", disable=not enabled, leave=False, dynamic_ncols=True,
-                mininterval=0.5)
+    def __init__(self, enabled: bool, total: int, desc: str):
+        import sys
+
+        from tqdm import tqdm
+
+        # Bars only on an interactive terminal; logs and CI output get the INFO lines instead.
+        interactive = hasattr(sys.stderr, "isatty") and sys.stderr.isatty()
+        self.bar = tqdm(total=total, desc=desc, unit="it", disable=not (enabled and interactive), leave=False,
+                        dynamic_ncols=True, mininterval=0.5)
+
+    def update(self, done: int = 1, total: Optional[int] = None) -> None:
+        if total is None:
+            self.bar.update(done)
+            return
+        if total != self.bar.total:
+            self.bar.total = total
+        self.bar.update(done - self.bar.n)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.bar.close()
+
+
+def _progress(enabled: bool, total: int, desc: str) -> _Progress:
+    return _Progress(enabled, total, desc)
 
 
 def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrite: bool = False,
                 resume: bool = False, progress: bool = True, user_keys: Optional[set] = None,
-                workers: int = 1, ray_address: Optional[str] = None) -> RunResult:
-    """Run the whole pipeline on ``input_path`` and write the run folder ``out_dir``."""
+                workers: int = 1, ray_address: Optional[str] = None, frontend=None) -> RunResult:
+    """Run the whole pipeline on ``input_path`` and write the run folder ``out_dir``.
+
+    ``frontend``: a prior provider object (``infer(frames, images) -> WindowPrior``) to use
+    instead of the one ``settings.frontend`` selects (library use and tests).
+    """
     import torch
 
     input_path = Path(input_path)
@@ -146,8 +174,10 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
                                num_windows=len(windows))
 
         # 3. priors + submap BA ----------------------------------------------------------------
-        submaps, events = _run_submaps(frames, source, windows, settings, device, out_dir, resume, progress,
-                                       timer, workers=workers, ray_address=ray_address)
+        submaps, events, frontend_name = _run_submaps(frames, source, windows, settings, device, out_dir,
+                                                      resume, progress, timer, workers=workers,
+                                                      ray_address=ray_address, frontend=frontend)
+        frontend_name = frontend_name or state.get("frontend", "")
         if not submaps:
             raise OptimizationError("no window could be reconstructed (see run.log): "
                                     "the frontend failed on every window")
@@ -155,7 +185,7 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         # 4. alignment, loops, pose graph -----------------------------------------------------
         runfolder.update_state(out_dir, stage="alignment")
         with timer.stage("alignment"):
-            world_from_submap, align_report = _align_submaps(submaps, source, settings, device, progress)
+            world_from_submap, align_report = _align_submaps(submaps, source, settings, device, frontend_name)
 
         # 5. every-frame poses ------------------------------------------------------------------
         runfolder.update_state(out_dir, stage="tracking")
@@ -168,7 +198,7 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         with timer.stage("export"):
             summary = _export(out_dir, input_path, frames, source, submaps, world_from_submap, cam_from_world,
                               kf_indices, kf_cam_from_world, settings, events, align_report, timer,
-                              time.perf_counter() - t_start, device)
+                              time.perf_counter() - t_start, device, frontend_name)
         runfolder.mark_complete(out_dir)
         from .exporters.report import format_summary_table
 
@@ -200,19 +230,18 @@ def _load_json(path: Path):
 
 
 def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: Path, resume: bool,
-                 progress: bool, timer: _Timer, workers: int = 1, ray_address=None):
+                 progress: bool, timer: _Timer, workers: int = 1, ray_address=None, frontend=None):
     from .frontend import make_frontend
     from .mapping import run_submap_ba
     from .mapping.store import load_submap, save_submap
 
     submaps: list[SubmapResult] = []
     events: list[dict] = []
-    frontend = None
     sub_root = out_dir / "submaps"
     sub_root.mkdir(exist_ok=True)
     for wi, window in enumerate(windows):
         folder = sub_root / f"{wi:03d}"
-        if resume and (folder / "COMPLETE").exists():
+        if resume and folder.is_dir():
             try:
                 res = load_submap(folder)
                 submaps.append(res)
@@ -224,6 +253,7 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
             with timer.stage("frontend_init"):
                 frontend = make_frontend(settings.frontend, device)
             log.info("frontend: %s", frontend.name)
+            runfolder.update_state(out_dir, frontend=frontend.name)
         wframes = [frames[i] for i in window]
         with timer.stage("load_images"):
             images = np.stack([source.load(f) for f in wframes])
@@ -250,18 +280,25 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
         save_submap(res, folder)
         submaps.append(res)
         runfolder.update_state(out_dir, submaps_done=len(submaps), last_window=wi)
-        if os.environ.get("COLMAP_VGGTGS_TEST_EXIT_AFTER_SUBMAP") == str(wi):
-            # Test hook for the kill-and-resume test: die like a killed process would.
-            log.warning("test hook: exiting hard after submap %d", wi)
-            os._exit(137)
-    return submaps, events
+    return submaps, events, (frontend.name if frontend is not None else None)
 
 
-def _align_submaps(submaps: list[SubmapResult], source, settings: Settings, device, progress: bool):
+def _align_submaps(submaps: list[SubmapResult], source, settings: Settings, device, frontend_name: str):
     """world_from_submap for every submap: sequential GNA edges + verified loops + pose graph."""
     from .globalmap import align_sequence
 
-    return align_sequence(submaps, source, settings, device)
+    cache: dict = {}
+
+    def factory():
+        if frontend_name != "vggt":
+            return None
+        if "f" not in cache:
+            from .frontend import make_frontend
+
+            cache["f"] = make_frontend(settings.frontend, device)
+        return cache["f"]
+
+    return align_sequence(submaps, source, settings, device, frontend_factory=factory)
 
 
 def _all_frame_poses(frames, source, submaps, world_from_submap, settings: Settings, device, progress: bool):
@@ -282,10 +319,12 @@ def _all_frame_poses(frames, source, submaps, world_from_submap, settings: Setti
 
 
 def _export(out_dir, input_path, frames, source, submaps, world_from_submap, cam_from_world, kf_indices,
-            kf_cam_from_world, settings: Settings, events, align_report, timer: _Timer, elapsed: float, device):
+            kf_cam_from_world, settings: Settings, events, align_report, timer: _Timer, elapsed: float, device,
+            frontend_name: str):
     from .finalize import export_run
 
-    return export_run(out_dir=out_dir, input_path=input_path, frames=frames, load_image=source.load,
+    return export_run(out_dir=out_dir, input_path=input_path, frames=frames, load_image=source.load_original,
                       submaps=submaps, world_from_submap=world_from_submap, cam_from_world=cam_from_world,
                       keyframe_indices=kf_indices, settings=settings, events=events, align_report=align_report,
-                      timings=timer.timings, elapsed=elapsed, device=str(device))
+                      timings=timer.timings, elapsed=elapsed, device=str(device),
+                      original_size=tuple(source.original_size), frontend=frontend_name or "")

@@ -1,0 +1,124 @@
+"""Export stage: everything a finished run folder holds, written atomically.
+
+Each writer writes to a temporary name and renames; ``OUT/COMPLETE`` is written by
+the pipeline only after this returns.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from .camera import Camera
+from .camera_fit import consensus_camera, refit_camera
+from .config import Settings
+from .geometry import Sim3
+from .types import Frame, Gaussians, SubmapResult
+
+log = logging.getLogger(__name__)
+
+
+def frame_submap_assignment(frames: Sequence[Frame], submaps: Sequence[SubmapResult]) -> np.ndarray:
+    """[N] index into ``submaps`` of the local submap of each frame: the one whose first
+    keyframe is the latest at or before the frame (paper, non-keyframe pose estimation)."""
+    starts = np.array([min(s.frame_indices) for s in submaps])
+    order = np.argsort(starts, kind="stable")
+    out = np.zeros(len(frames), dtype=np.int64)
+    for i in range(len(frames)):
+        k = np.searchsorted(starts[order], i, side="right") - 1
+        out[i] = order[max(k, 0)]
+    return out
+
+
+def export_camera(submaps: Sequence[SubmapResult], model: str) -> tuple[Camera, float]:
+    """The sequence's shared camera at the working resolution, fit to the COLMAP model."""
+    good = [s.camera for s in submaps if s.status == "ok"] or [s.camera for s in submaps]
+    cam = consensus_camera(good)
+    if model == "OPENCV":
+        return refit_camera(cam, ("k3",))
+    return cam, 0.0
+
+
+def export_run(*, out_dir: Path, input_path: Path, frames: list[Frame], load_image: Callable,
+               submaps: list[SubmapResult], world_from_submap: list[Sim3], cam_from_world: np.ndarray,
+               keyframe_indices: list[int], settings: Settings, events: list[dict], align_report: dict,
+               timings: dict, elapsed: float, device: str, original_size: tuple[int, int],
+               frontend: str = "") -> dict[str, Any]:
+    """Write the model, PLY, undistorted set, images, trajectories, calibration and report."""
+    from .exporters.calibration import write_calibration
+    from .exporters.colmap_model import write_colmap_model
+    from .exporters.images import link_images
+    from .exporters.ply import write_gaussians_ply
+    from .exporters.report import make_summary, write_report
+    from .exporters.trajectory import write_trajectories
+    from . import runfolder
+
+    out_dir = Path(out_dir)
+    ex = settings.export
+    model = ex.camera_model
+    camera, refit_rms = export_camera(submaps, model)
+
+    # Merged map in the world frame (submaps are not merged, only transformed).
+    parts = [s.gaussians.transformed(G.s, G.R, G.t) for s, G in zip(submaps, world_from_submap)]
+    gaussians_world = Gaussians.concatenate(parts) if parts else None
+
+    # Keyframe observers with their rendered depth in world units (the submap that posed them).
+    owner: dict[int, tuple[int, int]] = {}
+    for k, s in enumerate(submaps):
+        for local, fi in enumerate(s.frame_indices):
+            owner.setdefault(int(fi), (k, local))
+    kf = [i for i in keyframe_indices if i in owner]
+    depths = np.stack([submaps[owner[i][0]].depth[owner[i][1]] * world_from_submap[owner[i][0]].s for i in kf])
+
+    write_trajectories(out_dir, frames, cam_from_world, kf)
+    link_images(out_dir, frames, copy=ex.copy_images, load_image=load_image)
+    if ex.per_submap_cameras:
+        cams = []
+        for s in submaps:
+            c = s.camera
+            cams.append(refit_camera(c, ("k3",))[0] if model == "OPENCV" else c)
+        cam_arg: Any = cams
+        assignment = frame_submap_assignment(frames, submaps)
+    else:
+        cam_arg, assignment = camera, None
+    info = write_colmap_model(out_dir, frames, cam_from_world, cam_arg, gaussians_world,
+                              image_size=original_size, settings=ex, camera_assignment=assignment,
+                              keyframe_indices=kf, keyframe_depths=depths, seed=settings.seed)
+    if gaussians_world is not None:
+        write_gaussians_ply(out_dir / "gaussians.ply", gaussians_world)
+    write_calibration(out_dir, camera, model, image_size=original_size, submaps=submaps)
+    if ex.undistorted:
+        from .exporters.undistort import write_undistorted
+
+        try:
+            write_undistorted(out_dir)
+        except Exception as e:  # the distorted model is the product; this is a convenience copy
+            log.warning("could not write OUT/undistorted (%s)", e)
+            events.append({"kind": "undistorted_failed", "message": str(e)})
+
+    loops = align_report.get("loops", [])
+    cands = [{"query": r.get("query_submap"), "match": r.get("matched_submap"), "accepted": r.get("accepted"),
+              "loss": r.get("loss"), "log_scale": r.get("delta_s"), "reason": r.get("reason")} for r in loops]
+    summary = make_summary(
+        frames=len(frames), keyframes=len(keyframe_indices), submaps=submaps,
+        loops_accepted=align_report.get("loops_accepted", 0), loops_rejected=align_report.get("loops_rejected", 0),
+        loop_candidates=cands, camera=camera.scaled(*original_size), camera_model=model,
+        timings={**timings, "total": elapsed}, cam_from_world=cam_from_world, keyframe_indices=kf,
+        model_info=info, input=str(input_path), output=str(out_dir), device=device, frontend=frontend,
+        preset=settings.preset, elapsed=elapsed,
+        warnings=[f"{e.get('kind')}: {e.get('message', '')}" for e in events],
+    )
+    summary["degenerate"] = summary.get("degenerate", []) + [
+        {"submap": e.get("window"), "frames": "", "status": "failed", "message": e.get("message", "")}
+        for e in events if e.get("kind") in ("frontend_failure", "ba_failure")]
+    summary["alignment"] = {"sequential": align_report.get("sequential", []),
+                            "breaks": align_report.get("breaks", []),
+                            "pose_graph": align_report.get("pose_graph", {})}
+    summary["export"] = {"camera_refit_rms_px": refit_rms, "image_size": list(original_size)}
+    write_report(out_dir, summary)
+    runfolder.write_json_atomic(out_dir / "summary.json", summary)
+    runfolder.update_state(out_dir, timings={**timings, "total": elapsed}, frontend=frontend)
+    return summary

@@ -1,0 +1,123 @@
+"""Global consistency: sequential GNA edges, verified loops, the Sim(3) pose graph.
+
+Entry: :func:`align_sequence` turns the list of submaps into ``world_from_submap``
+(one Sim(3) per submap, the first is the identity) and a report of every edge and
+loop candidate for the run summary.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any, Callable, Optional
+
+import numpy as np
+
+from .config import Settings
+from .errors import AlignmentError
+from .geometry import Sim3
+from .types import SubmapResult
+
+log = logging.getLogger(__name__)
+
+
+def _shares_keyframe(a: SubmapResult, b: SubmapResult) -> bool:
+    return bool(set(a.frame_indices) & set(b.frame_indices))
+
+
+def align_sequence(submaps: list[SubmapResult], source, settings: Settings, device,
+                   frontend_factory: Optional[Callable[[], Any]] = None) -> tuple[list[Sim3], dict]:
+    """world_from_submap for every submap, plus a report dict.
+
+    ``source``: the FrameSource (to load keyframe images for retrieval and bridges).
+    ``frontend_factory``: returns the frontend used for VGGT loop bridges (None: the
+    COLMAP-style bridge by feature matching and absolute pose).
+    """
+    from .align.gna import GNAResult, align_consecutive
+    from .align.pose_graph import Edge, chain_from_edges, optimize_pose_graph
+
+    n = len(submaps)
+    report: dict[str, Any] = {"sequential": [], "loops": [], "breaks": []}
+    edges: list[Edge] = []
+    relative: list[Sim3] = []
+    for k in range(1, n):
+        ref, src = submaps[k - 1], submaps[k]
+        entry: dict[str, Any] = {"ref": ref.index, "src": src.index}
+        if not _shares_keyframe(ref, src):
+            log.warning("submaps %d and %d share no keyframe (a window in between failed); "
+                        "the trajectory is broken here and continues with an identity link", ref.index, src.index)
+            report["breaks"].append({"ref": ref.index, "src": src.index})
+            rel = Sim3()
+            entry.update(kind="break")
+        else:
+            try:
+                g: GNAResult = align_consecutive(ref, src, settings.gna, device=device)
+                rel = g.ref_from_src
+                entry.update(kind="gna" if settings.gna.enabled else "camera_tied", **g.to_dict())
+            except AlignmentError as e:
+                log.warning("submaps %d -> %d: alignment failed (%s); identity link", ref.index, src.index, e)
+                report["breaks"].append({"ref": ref.index, "src": src.index, "message": str(e)})
+                rel = Sim3()
+                entry.update(kind="break", message=str(e))
+        relative.append(rel)
+        edges.append(Edge(k - 1, k, rel, "sequential", 1.0))
+        report["sequential"].append(entry)
+    chain = chain_from_edges(n, edges)
+
+    loop_edges = _loops(submaps, source, settings, chain, report, frontend_factory)
+    if loop_edges:
+        world = optimize_pose_graph(chain, edges + loop_edges, settings.pose_graph)
+        report["pose_graph"] = {"nodes": n, "edges": len(edges) + len(loop_edges), "optimized": True}
+    else:
+        world = chain
+        report["pose_graph"] = {"nodes": n, "edges": len(edges), "optimized": False}
+    report["loops_accepted"] = sum(1 for r in report["loops"] if r.get("accepted"))
+    report["loops_rejected"] = sum(1 for r in report["loops"] if not r.get("accepted"))
+    return world, report
+
+
+def _loops(submaps, source, settings: Settings, chain: list[Sim3], report: dict, frontend_factory):
+    """Retrieval, bridge and GNA verification for every submap; accepted edges."""
+    if not settings.loops.enabled or len(submaps) < settings.loops.min_submap_gap + 1:
+        return []
+    from .align.loops import colmap_bridge, verify_loop, vggt_bridge
+    from .align.retrieval import VLADDescriptor, find_loop_candidates
+
+    images = [source.load_many(res.frame_indices) for res in submaps]
+    try:
+        vlad = VLADDescriptor()
+        all_desc = vlad.fit_describe(np.concatenate(images))
+    except Exception as e:  # retrieval is best effort: no loops rather than no model
+        log.warning("loop retrieval unavailable (%s); continuing without loop closure", e)
+        return []
+    desc, start = [], 0
+    for im in images:
+        desc.append(all_desc[start:start + len(im)])
+        start += len(im)
+    # The overlap keyframe duplicates the predecessor's last frame: never a query.
+    exclude = [[0] if k > 0 else [] for k in range(len(submaps))]
+    accepted = []
+    from .align.pose_graph import Edge
+
+    for q in range(len(submaps)):
+        cand = find_loop_candidates(desc, q, settings.loops, exclude_frames=exclude)
+        if cand is None:
+            continue
+        query, matched = submaps[q], submaps[cand.matched_submap]
+        front = frontend_factory() if frontend_factory is not None else None
+        if front is not None and getattr(front, "name", "") == "vggt":
+            frames = [source.frames[i] for i in query.frame_indices]
+            bridge = vggt_bridge(front.infer, frames, images[q], query, cand.query_frame,
+                                 source.frames[matched.frame_indices[cand.matched_frame]],
+                                 images[cand.matched_submap][cand.matched_frame], matched, cand.matched_frame)
+        else:
+            bridge = colmap_bridge(query, images[q][cand.query_frame], cand.query_frame, matched,
+                                   images[cand.matched_submap][cand.matched_frame], cand.matched_frame)
+        chain_mq = chain[cand.matched_submap].inverse() @ chain[q]
+        res = verify_loop(cand, bridge, matched, query, chain_mq, settings.gna, settings.loops)
+        report["loops"].append(res.to_dict())
+        log.info("loop %d <-> %d: %s (%s)", q, cand.matched_submap, "accepted" if res.accepted else "rejected",
+                 res.reason)
+        if res.accepted:
+            accepted.append(res.edge if res.edge is not None else
+                            Edge(cand.matched_submap, q, bridge.matched_from_query, "loop", 1.0))
+    return accepted
