@@ -1,0 +1,78 @@
+"""``OUT/images``: the input frames under their COLMAP image names.
+
+With it ``OUT`` is directly a gsplat / nerfstudio data folder (``sparse/0`` + ``images``).
+Frames with a file are linked (one absolute symlink per file, relative names preserved, so
+the folder holds exactly the model's images: gsplat pairs model names with the sorted file
+list) or copied (``copy=True``). Video frames (``Frame.path is None``) are written as PNG from
+``load_image(frame)``. The folder is built under a temporary name and renamed at the end.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+from pathlib import Path
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+
+from colmap_vggtgs.errors import ExportError
+from colmap_vggtgs.types import Frame
+
+from .atomic import staging
+
+log = logging.getLogger(__name__)
+
+
+def _write_png(path: Path, image: np.ndarray) -> None:
+    import cv2
+
+    img = np.asarray(image)
+    if img.dtype != np.uint8:
+        img = np.clip(np.rint(img.astype(np.float64) * 255.0), 0, 255).astype(np.uint8)
+    if img.ndim == 3 and img.shape[2] == 3:
+        img = img[:, :, ::-1]  # RGB -> BGR for cv2
+    if not cv2.imwrite(str(path), np.ascontiguousarray(img)):
+        raise ExportError(f"cannot write image {path}")
+
+
+def link_images(out_dir: str | os.PathLike, frames: Sequence[Frame], *, copy: bool = False,
+                load_image: Optional[Callable[[Frame], np.ndarray]] = None) -> Path:
+    """Create ``OUT/images`` with one entry per frame named ``frame.name``. Returns its path.
+
+    ``load_image(frame) -> [H, W, 3]`` RGB (float in [0, 1] or uint8) is required for frames
+    without a file; their names must end in ``.png`` (the writer keeps the name as given).
+    """
+    final = Path(out_dir) / "images"
+    with staging(final, directory=True) as tmp:
+        for fr in frames:
+            rel = Path(fr.name)
+            if rel.is_absolute() or ".." in rel.parts:
+                raise ExportError(f"frame name {fr.name!r} must be a relative path inside the input")
+            dst = tmp / rel
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            if fr.path is None:
+                if load_image is None:
+                    raise ExportError(f"frame {fr.name!r} has no file; pass load_image to write it")
+                _write_png(dst, load_image(fr))
+            else:
+                src = Path(fr.path).resolve()
+                if not src.is_file():
+                    raise ExportError(f"input frame {src} no longer exists")
+                if copy:
+                    shutil.copy2(src, dst)
+                else:
+                    os.symlink(src, dst)
+    log.info("%s %d frames into %s", "copied" if copy else "linked", len(frames), final)
+    return final
+
+
+def image_size_of(path: str | os.PathLike) -> tuple[int, int]:
+    """(width, height) of an image file (reads the header through cv2)."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ExportError(f"cannot read image {path}")
+    return int(img.shape[1]), int(img.shape[0])

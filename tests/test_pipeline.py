@@ -1,0 +1,123 @@
+"""End to end on synthetic sequences: outputs, accuracy, kill-and-resume, determinism."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+RUNNER = Path(__file__).with_name("_pipeline_runner.py")
+sys.path.insert(0, str(RUNNER.parent))
+import _pipeline_runner as runner  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def sequence_folder(tmp_path_factory):
+    from colmap_vggtgs.synthetic import make_sequence
+
+    seq = make_sequence(**runner.SEQUENCE)
+    folder = seq.write(tmp_path_factory.mktemp("seq") / "images")
+    return seq, folder
+
+
+def _run(images, out, *extra, kill_when=None, timeout=600):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    p = subprocess.Popen([sys.executable, str(RUNNER), str(images), str(out), *extra], env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    if kill_when is None:
+        so, se = p.communicate(timeout=timeout)
+        assert p.returncode == 0, se[-3000:]
+        return
+    t0 = time.time()
+    while p.poll() is None and time.time() - t0 < timeout:
+        if kill_when():
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+            return
+        time.sleep(0.02)
+    raise AssertionError("the run finished before it could be killed")
+
+
+def _traj(out: Path) -> np.ndarray:
+    rows = [ln.split() for ln in (out / "trajectory.tum").read_text().splitlines() if ln and ln[0] != "#"]
+    return np.array(rows, dtype=np.float64)
+
+
+@pytest.fixture(scope="module")
+def full_run(sequence_folder, tmp_path_factory):
+    _, images = sequence_folder
+    out = tmp_path_factory.mktemp("full") / "out"
+    _run(images, out)
+    return out
+
+
+@pytest.mark.slow
+def test_run_folder_is_complete_and_loads_in_pycolmap(full_run, sequence_folder):
+    import pycolmap
+
+    seq, _ = sequence_folder
+    out = full_run
+    for name in ("COMPLETE", "run.json", "config.yaml", "run.log", "gaussians.ply", "trajectory.tum",
+                 "keyframes.tum", "calibration.json", "report.html", "sparse/0/cameras.bin",
+                 "sparse/0/images.bin", "sparse/0/points3D.bin"):
+        assert (out / name).exists(), name
+    state = json.loads((out / "run.json").read_text())
+    assert state["complete"] is True
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    assert rec.num_reg_images() == len(seq.names) and len(rec.cameras) == 1
+    assert {im.name for im in rec.images.values()} == set(seq.names)
+    assert rec.num_points3D() > 100
+    cam = next(iter(rec.cameras.values()))
+    assert cam.model.name == "OPENCV" and (cam.width, cam.height) == (96, 72)
+    # every image is a link to its input frame
+    assert all((out / "images" / n).exists() for n in seq.names)
+
+
+@pytest.mark.slow
+def test_accuracy_against_ground_truth(full_run, sequence_folder):
+    from colmap_vggtgs.eval.evaluate import evaluate
+
+    _, images = sequence_folder
+    m = evaluate(full_run, images / "groundtruth.txt", gt_calib=images / "calibration.json", echo=False)
+    assert m["num_frames_matched"] == runner.SEQUENCE["num_frames"]
+    # Within 3 % of the trajectory's extent, and the calibration clearly better than the prior's.
+    assert m["ate_rmse_m"] < 0.03 * m["gt_extent_m"], m
+    from colmap_vggtgs.camera import Camera
+    from colmap_vggtgs.eval.calibration import calibration_errors
+    from colmap_vggtgs.synthetic import default_camera
+
+    gt = default_camera(96, 72)
+    p = runner.PERTURB
+    prior = Camera(96, 72, gt.fx * p.focal_scale, gt.fy * p.focal_scale, gt.cx + p.pp_offset_frac * 96,
+                   gt.cy + p.pp_offset_frac * 72)
+    prior_err = calibration_errors(gt, prior).proj_mean_px
+    assert m["calib_proj_err_px"] < 0.6 * prior_err, (m["calib_proj_err_px"], prior_err)
+
+
+@pytest.mark.slow
+def test_kill_after_first_submap_then_resume_matches(full_run, sequence_folder, tmp_path):
+    _, images = sequence_folder
+    out = tmp_path / "out"
+    first = out / "submaps" / "000"
+    _run(images, out, kill_when=lambda: first.is_dir())
+    assert not (out / "COMPLETE").exists() and not (out / "sparse").exists()
+    assert not (out / "submaps" / "003").exists(), "killed too late to test resume"
+    # Without --resume the folder is refused; with it the run finishes.
+    r = subprocess.run([sys.executable, "-m", "colmap_vggtgs.cli.main", "reconstruct", str(images), str(out),
+                        "--device", "cpu"], capture_output=True, text=True)
+    assert r.returncode == 2 and "--resume" in r.stderr
+    _run(images, out, "--resume")
+    assert (out / "COMPLETE").exists()
+    log = (out / "run.log").read_text()
+    assert "resume: submap 0 loaded" in log
+    a, b = _traj(full_run), _traj(out)
+    assert a.shape == b.shape
+    assert np.abs(a[:, 1:4] - b[:, 1:4]).max() < 1e-4
+    assert np.abs(np.abs((a[:, 4:] * b[:, 4:]).sum(1)) - 1).max() < 1e-6
