@@ -37,18 +37,26 @@ class KeyframeSettings:
     min_tracks: int = 10  # ... or when fewer valid tracks remain
     reference_width: int = 640  # displacements are measured at this image width
     max_corners: int = 400  # Shi-Tomasi corners tracked from each keyframe
+    track_width: int = 320  # LK runs at this image width (displacements rescaled); 0: input width
+    fb_max_error: float = 1.0  # forward-backward LK error (px at track_width) of a valid track
+    last_frame_fraction: float = 0.5  # last frame is a keyframe if it moved >= this * tau_disp
 
     def validate(self) -> None:
         _check(self.tau_disp > 0, "keyframes.tau_disp must be > 0")
         _check(self.min_tracks >= 1, "keyframes.min_tracks must be >= 1")
+        _check(self.max_corners >= self.min_tracks, "keyframes.max_corners must be >= min_tracks")
+        _check(self.track_width >= 0, "keyframes.track_width must be >= 0")
+        _check(self.fb_max_error > 0, "keyframes.fb_max_error must be > 0")
 
 
 @dataclass
 class WindowSettings:
     size: int = 24  # S: new keyframes per submap window
     overlap: int = 1  # O: keyframes shared with the previous window
+    min_tail: int = 3  # a last window with fewer new keyframes is merged into the previous one
 
     def validate(self) -> None:
+        _check(self.min_tail >= 1, "windows.min_tail must be >= 1")
         _check(self.size >= 2, "windows.size must be >= 2")
         _check(self.overlap == 1, "windows.overlap must be 1 (the alignment uses one shared keyframe)")
 
@@ -105,6 +113,13 @@ class BASettings:
     prune_opacity: float = 0.005
     max_gaussians: int = 400_000
     sh_degree: int = 0  # SH degree of the colours (0: view-independent DC only)
+    densify_percent_dense: float = 0.01  # clone below / split above this max scale (x scene scale)
+    prune_scale: float = 0.1  # prune Gaussians whose max scale exceeds this (x scene scale)
+    seed: int = 0  # view sampling and split noise (combined with the submap index)
+    nan_lr_factor: float = 0.5  # learning rates are multiplied by this after a reverted step
+    max_nan_reverts: int = 20  # stop the BA (status "degenerate") after this many reverts
+    render_backend: str = "auto"  # auto (gsplat on CUDA, torch elsewhere) | gsplat | torch
+    render_tile_size: int = 0  # rasterizer tile edge (px); 0: 16 on CUDA, 8 on CPU (~2.5x faster there)
 
     def validate(self) -> None:
         _check(self.iterations >= 0, "ba.iterations must be >= 0")
@@ -112,6 +127,9 @@ class BASettings:
         _check(self.init_stride >= 1, "ba.init_stride must be >= 1")
         _check(self.s_k > 0 and self.s_p > 0, "ba.s_k and ba.s_p must be > 0")
         _check(self.sh_degree in (0, 1, 2, 3), "ba.sh_degree must be 0..3")
+        _check(self.render_backend in ("auto", "gsplat", "torch"), "ba.render_backend must be auto, gsplat or torch")
+        _check(self.views_per_iter >= 0, "ba.views_per_iter must be >= 0")
+        _check(0 < self.nan_lr_factor <= 1, "ba.nan_lr_factor must be in (0, 1]")
 
 
 @dataclass
@@ -126,10 +144,18 @@ class GNASettings:
     lambda_det: float = 0.5  # weight of the log-determinant term
     lambda_sp: float = 0.1  # weight of the spacing prior
     max_log_scale_step: float = 0.3  # |u - log s0| bound for sequential alignment
-    iterations_per_stage: int = 40
+    verify_max_log_scale: float = 0.7  # |u - log s0| search range for loop verification (no keep-if-better)
+    iterations_per_stage: int = 40  # max bounded-Brent evaluations per fixed-neighbourhood solve
+    refresh_rounds: int = 4  # a stage is re-solved with refreshed neighbourhoods until u moves < u_tol
+    u_tol: float = 1e-4  # convergence tolerance on u = log s
+    min_selected: int = 50  # GNA fails (success=False) with fewer selected Gaussians on either side
+    inlier_mahalanobis: float = 9.0  # a Gaussian "has a counterpart" if its best d^T S^-1 d is at most this
+    min_inlier_fraction: float = 0.6  # GNA fails when fewer Gaussians (weighted, worse direction) have one (synthetic: same scene 0.99, other scene 0.44)
 
     def validate(self) -> None:
         _check(self.k_neighbors >= 1, "gna.k_neighbors must be >= 1")
+        _check(self.refresh_rounds >= 1, "gna.refresh_rounds must be >= 1")
+        _check(self.max_log_scale_step > 0 and self.verify_max_log_scale > 0, "gna scale bounds must be > 0")
         _check(len(self.tau_schedule) >= 1, "gna.tau_schedule needs at least one bandwidth")
 
 
@@ -150,16 +176,40 @@ class LoopSettings:
 @dataclass
 class PoseGraphSettings:
     prior_weight: float = 1e6  # strong prior on the first node
-    loop_huber: float = 0.1  # robust loss scale on loop edges
-    max_iterations: int = 100
+    loop_huber: float = 0.1  # robust loss scale on loop edges (on the weighted 7-vector residual)
+    loop_loss: str = "huber"  # huber | cauchy
+    max_iterations: int = 100  # Ceres iterations per re-linearisation
+    outer_iterations: int = 10  # re-linearisations (fold increments into the nodes, solve again)
+    translation_weight: float = 1.0  # information of the residual's translation part (submap units^-2)
+    rotation_weight: float = 1.0  # ... rotation part (rad^-2)
+    scale_weight: float = 1.0  # ... log-scale part
+
+    def validate(self) -> None:
+        _check(self.loop_loss in ("huber", "cauchy"), "pose_graph.loop_loss must be huber or cauchy")
+        _check(self.prior_weight > 0 and self.loop_huber > 0, "pose_graph weights must be > 0")
+        _check(self.outer_iterations >= 1, "pose_graph.outer_iterations must be >= 1")
 
 
 @dataclass
 class TrackingSettings:
     enabled: bool = True  # estimate every non-keyframe's pose (else interpolate)
     iterations: int = 90  # SE(3) refinement iterations per frame
-    lr_pose: float = 2e-3
+    lr_pose: float = 2e-3  # Adam step on the rotation (rad)
+    lr_translation: float = 1e-3  # Adam step on the translation, as a fraction of the median rendered depth
+    pyramid_levels: int = 2  # coarse-to-fine: iterations split over this many resolutions (factor 2)
+    lr_final_factor: float = 0.1  # learning rates decay exponentially to this fraction
     batch_size: int = 16  # frames per render call
+    optimize_exposure: bool = True  # per-frame affine exposure (a, b), initialised from the previous keyframe
+    lr_exposure: float = 1e-2
+    min_alpha: float = 0.5  # photometric loss only where the submap covers the pixel
+    black_threshold: float = 0.02  # pixels darker than this in every channel are border, not image
+    render_backend: str = "auto"  # rasterizer: auto (gsplat on CUDA, torch on CPU) | gsplat | torch
+
+    def validate(self) -> None:
+        _check(self.iterations >= 0, "tracking.iterations must be >= 0")
+        _check(self.render_backend in ("auto", "gsplat", "torch"), "tracking.render_backend must be auto, gsplat or torch")
+        _check(self.batch_size >= 1, "tracking.batch_size must be >= 1")
+        _check(0 < self.lr_final_factor <= 1, "tracking.lr_final_factor must be in (0, 1]")
 
 
 @dataclass

@@ -1,0 +1,393 @@
+"""Weights-free prior: pycolmap structure-from-motion inside one window (CPU, offline).
+
+Per window:
+
+1. the window's images are written as PNG (working resolution) into a temporary folder;
+2. SIFT extraction with one shared camera (``CameraMode.SINGLE``, model from the
+   settings, focal prior 1.2 * max(W, H), as COLMAP does without EXIF);
+3. matching: exhaustive inside the window (``colmap_exhaustive``; S <= ~27 frames is
+   affordable), else sequential;
+3b. focal self-calibration: when enough verified pairs are homographies of a rotating
+   camera (hand-held video often is), the focal length is estimated from them
+   (:func:`focal_from_homographies`) and replaces the 1.2 * max(W, H) guess as a prior;
+   in low-parallax windows incremental SfM otherwise drifts to a wrong focal length;
+4. incremental mapping; the reconstruction with the most registered images (then
+   points) is kept; when fewer than 80 % of the frames register, the mapping is re-run
+   on the same matches with COLMAP's stricter initialisation and the self-calibrated
+   focal held fixed (this rescued 2 of 3 poorly registered windows of fr1/rpy);
+5. conversion to a :class:`WindowPrior`:
+
+   * ``cam_from_world`` window-local: the first *registered* frame is the identity;
+   * K from the COLMAP camera (COLMAP's +0.5 pixel convention converted to OpenCV by
+     :meth:`Camera.from_colmap`); the prior's shared camera has zero distortion as
+     every frontend's (the COLMAP radial estimate is logged, not passed on);
+   * sparse z-depth: every triangulated point is written at the pixels where it is
+     observed (its keypoint, splatted to a ``splat x splat`` neighbourhood, nearest
+     depth wins); ``valid`` marks those pixels;
+   * confidence per observation ``sqrt(track length) / (1 + reprojection error px)``;
+   * the window unit is normalised so that the median valid depth is 1.
+
+Partial registration: frames COLMAP could not register are *dropped* from the prior
+(``prior.frame_indices`` lists the frames kept, in window order) and logged; the
+pipeline treats them as non-keyframes. When the window's first frame is among them,
+the prior is anchored at the first registered frame (and the overlap with the previous
+window is lost: the pipeline should check ``prior.frame_indices[0]``). No model with
+at least two registered frames and ``min_points3D`` points raises :class:`FrontendError`.
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+import time
+from pathlib import Path
+from typing import Optional
+
+import cv2
+import numpy as np
+
+from ..camera import Camera
+from ..config import FrontendSettings
+from ..errors import FrontendError
+from ..types import Frame, WindowPrior
+from .base import build_prior, check_window
+
+logger = logging.getLogger(__name__)
+
+FOCAL_PRIOR_FACTOR = 1.2  # COLMAP's default focal guess without EXIF: 1.2 * max(W, H)
+
+
+class ColmapFrontend:
+    """pycolmap SfM per window (see the module docstring)."""
+
+    name = "colmap"
+
+    def __init__(self, settings: Optional[FrontendSettings] = None, splat: int = 3,
+                 num_threads: int = -1, workdir: Optional[Path] = None,
+                 fix_self_calibrated_focal: bool = False, relaxed_init: bool = True,
+                 min_registered_fraction: float = 0.8, max_retries: int = 2, min_points3D: int = 100):
+        """``splat``: odd side of the square each observation's depth is written to;
+        ``workdir``: keep COLMAP's files there (None: a temporary folder);
+        ``fix_self_calibrated_focal``: hold the homography focal fixed in COLMAP's BA
+        (on fr1/rpy this registers fewer frames with worse rotations, so it is off);
+        ``relaxed_init``: accept initial pairs with >= 50 inliers and >= 4 deg
+        triangulation angle (COLMAP: 100 and 16, tuned for photo collections);
+        ``min_registered_fraction`` / ``max_retries``: when fewer frames register, the
+        mapping is re-run (same features and matches) with the other initialisation rule,
+        then with the focal length fixed at the self-calibrated value, up to
+        ``max_retries`` times; the run registering most frames (then most points) wins;
+        ``min_points3D``: models with fewer triangulated points do not count (their
+        sparse depth could not initialise a map)."""
+        self.settings = settings or FrontendSettings()
+        if splat < 1 or splat % 2 == 0:
+            raise ValueError(f"splat must be a positive odd number, got {splat}")
+        self.splat = splat
+        self.num_threads = num_threads
+        self.workdir = workdir  # keep the COLMAP files there (debugging); None: a temp folder
+        self.last_timings: dict[str, float] = {}
+        self.fix_self_calibrated_focal = fix_self_calibrated_focal
+        self.min_registered_fraction = min_registered_fraction
+        self.max_retries = max_retries
+        self.min_points3D = min_points3D
+        self.relaxed_init = relaxed_init
+        self.focal_prior: Optional[float] = None  # the last window's self-calibrated focal (px)
+
+    # ------------------------------------------------------------------
+    def infer(self, frames: list[Frame], images: np.ndarray) -> WindowPrior:
+        """Prior for one window; ``images`` [S, H, W, 3] float32 in [0, 1]."""
+        S, H, W = check_window(frames, images, min_frames=2)
+        if self.workdir is not None:
+            work = Path(self.workdir)
+            work.mkdir(parents=True, exist_ok=True)
+            return self._run(frames, images, work)
+        with tempfile.TemporaryDirectory(prefix="colmap_vggtgs_") as tmp:
+            return self._run(frames, images, Path(tmp))
+
+    # ------------------------------------------------------------------
+    def _run(self, frames: list[Frame], images: np.ndarray, work: Path) -> WindowPrior:
+        import pycolmap
+
+        # COLMAP's own (glog) progress lines are very chatty; keep them unless debugging.
+        old_level = pycolmap.logging.minloglevel
+        if not logger.isEnabledFor(logging.DEBUG):
+            pycolmap.logging.minloglevel = 2  # errors only
+        try:
+            return self._run_colmap(pycolmap, frames, images, work)
+        finally:
+            pycolmap.logging.minloglevel = old_level
+
+    def _run_colmap(self, pycolmap, frames: list[Frame], images: np.ndarray, work: Path) -> WindowPrior:
+        S, H, W = images.shape[:3]
+        s = self.settings
+        timings: dict[str, float] = {}
+        t = time.perf_counter()
+        image_dir = work / "images"
+        image_dir.mkdir(exist_ok=True)
+        local_names = [f"{i:04d}.png" for i in range(S)]  # frame names may hold sub-folders
+        for name, img in zip(local_names, images):
+            u8 = np.clip(np.round(np.asarray(img) * 255.0), 0, 255).astype(np.uint8)
+            if not cv2.imwrite(str(image_dir / name), cv2.cvtColor(u8, cv2.COLOR_RGB2BGR)):
+                raise FrontendError(f"colmap frontend: cannot write temporary image {image_dir / name}")
+        db_path = work / "database.db"
+        if db_path.exists():
+            db_path.unlink()
+
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = s.colmap_camera_model
+        reader.default_focal_length_factor = FOCAL_PRIOR_FACTOR
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.num_threads = self.num_threads
+        extraction.use_gpu = False
+        extraction.sift.max_num_features = s.colmap_max_features
+        pycolmap.extract_features(db_path, image_dir, image_names=local_names,
+                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                                  extraction_options=extraction, device=pycolmap.Device.cpu)
+        timings["extract"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.num_threads = self.num_threads
+        matching.use_gpu = False
+        if s.colmap_exhaustive:
+            pycolmap.match_exhaustive(db_path, matching_options=matching, device=pycolmap.Device.cpu)
+        else:
+            pairing = pycolmap.SequentialPairingOptions()
+            pairing.overlap = 10
+            pycolmap.match_sequential(db_path, matching_options=matching, pairing_options=pairing,
+                                      device=pycolmap.Device.cpu)
+        timings["match"] = time.perf_counter() - t
+        self.focal_prior = None
+        focal_fixed = self._set_focal_prior(pycolmap, db_path, W, H)
+
+        t = time.perf_counter()
+        # Attempts: the configured one first; if it leaves many frames unregistered, the
+        # other initialisation rule and (when self-calibrated) a fixed focal length.
+        attempts = [(self.relaxed_init, focal_fixed and self.fix_self_calibrated_focal)]
+        for alt in [(not self.relaxed_init, focal_fixed), (self.relaxed_init, focal_fixed)]:
+            if alt not in attempts:
+                attempts.append(alt)
+        attempts = attempts[: 1 + max(0, self.max_retries)]
+        target = int(np.ceil(self.min_registered_fraction * S))
+        rec, errors = None, []
+        for k, (relaxed, fix_focal) in enumerate(attempts):
+            try:
+                cand = self._map(pycolmap, db_path, image_dir, work / f"sparse{k}", S, relaxed, fix_focal)
+            except Exception as e:  # pycolmap raises plain RuntimeError/ValueError
+                errors.append(str(e))
+                continue
+            if cand is not None and (rec is None or _rank(cand) > _rank(rec)):
+                rec = cand
+            n_reg = 0 if rec is None else rec.num_reg_images()
+            if n_reg >= target:
+                break
+            if k + 1 < len(attempts):
+                logger.info("colmap frontend: %d/%d frames registered; retrying the mapping with "
+                            "relaxed_init=%s, fixed focal=%s", n_reg, S, *attempts[k + 1])
+        timings["map"] = time.perf_counter() - t
+        self.last_timings = timings
+        if rec is None:
+            why = f" ({'; '.join(errors)})" if errors else ""
+            raise FrontendError(
+                f"colmap frontend: no reconstruction for the window {frames[0].name}..{frames[-1].name} "
+                f"({S} frames): no model with >= 2 registered frames and >= {self.min_points3D} "
+                f"triangulated points (too few matches, blur, or too little parallax){why}")
+        return self._to_prior(rec, frames, images, local_names)
+
+    # ------------------------------------------------------------------
+    def _map(self, pycolmap, db_path: Path, image_dir: Path, out_dir: Path, S: int,
+             relaxed: bool, fix_focal: bool):
+        """One incremental-mapping run; the best model with 3D points, or None."""
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.num_threads = self.num_threads
+        opts.min_model_size = min(3, S)
+        opts.multiple_models = True
+        opts.extract_colors = False
+        opts.random_seed = 0
+        opts.mapper.random_seed = 0
+        opts.triangulation.random_seed = 0
+        if relaxed:
+            # Short windows of small-baseline video: accept weaker initial pairs than the
+            # defaults (100 inliers, 16 deg), which are tuned for photo collections.
+            opts.mapper.init_min_num_inliers = 50
+            opts.mapper.init_min_tri_angle = 4.0
+        if fix_focal:
+            # Low parallax: SfM cannot separate focal length from depth and may drift.
+            opts.ba_refine_focal_length = False
+            opts.mapper.abs_pose_refine_focal_length = False
+        out_dir.mkdir(exist_ok=True)
+        recs = pycolmap.incremental_mapping(db_path, image_dir, out_dir, options=opts)
+        recs = [r for r in recs.values() if r.num_points3D() >= self.min_points3D and r.num_reg_images() >= 2]
+        return max(recs, key=_rank) if recs else None
+
+    # ------------------------------------------------------------------
+    def _set_focal_prior(self, pycolmap, db_path: Path, W: int, H: int) -> bool:
+        """Replace COLMAP's 1.2 * max(W, H) focal guess by a self-calibrated one when the
+        window is rotation-dominated (hand-held video often is): there the focal length
+        is nearly unobservable for incremental SfM, which then drifts to nonsense, but the
+        pairwise homographies H ~ K R K^-1 determine it (see :func:`focal_from_homographies`)."""
+        db = pycolmap.Database.open(str(db_path))
+        try:
+            _, geoms = db.read_two_view_geometries()
+            hs = [np.asarray(g.H) for g in geoms
+                  if len(g.inlier_matches) >= 50 and int(g.config) in (_PANORAMIC, _PLANAR_OR_PANORAMIC)]
+            f = focal_from_homographies(hs, W, H)
+            if f is None:
+                logger.debug("colmap frontend: %d rotation-like pairs, keeping the default focal prior", len(hs))
+                return False
+            for cam in db.read_all_cameras():
+                params = np.array(cam.params, dtype=np.float64)
+                for k in cam.focal_length_idxs():
+                    params[k] = f
+                cam.params = params
+                cam.has_prior_focal_length = True
+                db.update_camera(cam)
+            logger.info("colmap frontend: focal prior %.1f px from %d rotation-dominated pairs", f, len(hs))
+            self.focal_prior = f
+            return True
+        finally:
+            db.close()
+
+    # ------------------------------------------------------------------
+    def _to_prior(self, rec, frames: list[Frame], images: np.ndarray, local_names: list[str]) -> WindowPrior:
+        S, H, W = images.shape[:3]
+        by_name = {img.name: img for img in rec.images.values() if img.has_pose}
+        keep = [i for i, n in enumerate(local_names) if n in by_name]
+        dropped = [frames[i].name for i in range(S) if i not in keep]
+        if len(keep) < 2:
+            raise FrontendError(
+                f"colmap frontend: only {len(keep)} of {S} frames registered in the window "
+                f"{frames[0].name}..{frames[-1].name}; need at least 2 (too little texture or parallax)")
+        if dropped:
+            logger.warning("colmap frontend: %d of %d frames not registered, dropped from the window: %s",
+                           len(dropped), S, ", ".join(dropped))
+        if keep[0] != 0:
+            logger.warning("colmap frontend: the window's first frame %s is unregistered; the prior is "
+                           "anchored at %s", frames[0].name, frames[keep[0]].name)
+
+        n = len(keep)
+        T = np.zeros((n, 4, 4))
+        Ks = np.zeros((n, 3, 3))
+        depth = np.full((n, H, W), np.inf, np.float32)
+        conf = np.zeros((n, H, W), np.float32)
+        r = self.splat // 2
+        offsets = np.arange(-r, r + 1)
+        dy, dx = np.meshgrid(offsets, offsets, indexing="ij")
+        dy, dx = dy.ravel(), dx.ravel()
+        cam_params = {}
+        for j, i in enumerate(keep):
+            img = by_name[local_names[i]]
+            pose = img.cam_from_world()
+            T[j, :3, :4] = pose.matrix()
+            T[j, 3, 3] = 1.0
+            cam = rec.cameras[img.camera_id]
+            if cam.width != W or cam.height != H:
+                raise FrontendError(f"colmap frontend: camera is {cam.width}x{cam.height}, images {W}x{H}")
+            ocv = Camera.from_colmap(cam.model.name, W, H, list(cam.params))
+            cam_params[img.camera_id] = (cam.model.name, list(cam.params))
+            Ks[j] = ocv.K()
+            # Observations with a 3D point: keypoint (COLMAP pixel convention) and z-depth.
+            xy, z, c = [], [], []
+            R, t = T[j, :3, :3], T[j, :3, 3]
+            for p2d in img.points2D:
+                if not p2d.has_point3D():
+                    continue
+                p3d = rec.points3D[p2d.point3D_id]
+                zc = float(R[2] @ p3d.xyz + t[2])
+                if zc <= 0:
+                    continue
+                xy.append(p2d.xy)
+                z.append(zc)
+                err = p3d.error if p3d.has_error() else 1.0
+                c.append(np.sqrt(p3d.track.length()) / (1.0 + max(err, 0.0)))
+            if not xy:
+                continue
+            xy = np.asarray(xy) - 0.5  # COLMAP -> OpenCV pixel centres
+            z, c = np.asarray(z, np.float32), np.asarray(c, np.float32)
+            px = np.round(xy[:, 0]).astype(int)[:, None] + dx[None]
+            py = np.round(xy[:, 1]).astype(int)[:, None] + dy[None]
+            zz = np.broadcast_to(z[:, None], px.shape).ravel()
+            cc = np.broadcast_to(c[:, None], px.shape).ravel()
+            px, py = px.ravel(), py.ravel()
+            ok = (px >= 0) & (px < W) & (py >= 0) & (py < H)
+            px, py, zz, cc = px[ok], py[ok], zz[ok], cc[ok]
+            # Nearest depth wins where splats overlap (occlusion boundaries).
+            np.minimum.at(depth[j], (py, px), zz)
+            win = zz == depth[j, py, px]
+            conf[j, py[win], px[win]] = cc[win]
+        valid = np.isfinite(depth)
+        depth = np.where(valid, depth, 0.0).astype(np.float32)
+        if not valid.any():
+            raise FrontendError("colmap frontend: the reconstruction has no triangulated points")
+        # Normalise the arbitrary SfM unit: median sparse depth 1.
+        unit = float(np.median(depth[valid]))
+        T[:, :3, 3] /= unit
+        depth /= unit
+        conf = np.where(valid, conf, 1e-6)
+        for cid, (model, params) in cam_params.items():
+            logger.info("colmap frontend: %d/%d frames registered, %d points, camera %s %s",
+                        n, S, rec.num_points3D(), model, np.round(params, 4).tolist())
+        f_est = float(np.mean(Ks[:, 0, 0]))
+        if self.focal_prior is not None and abs(np.log(f_est / self.focal_prior)) > np.log(1.25):
+            logger.warning("colmap frontend: SfM focal %.1f px departs from the rotation-based estimate "
+                           "%.1f px (low parallax window); the BA will have to correct it",
+                           f_est, self.focal_prior)
+        kept_frames = [frames[i] for i in keep]
+        prior = build_prior(kept_frames, np.asarray(images)[keep], T, Ks, depth, conf, valid, source=self.name)
+        return prior
+
+
+def _rank(rec) -> tuple[int, int]:
+    return (rec.num_reg_images(), rec.num_points3D())
+
+
+# pycolmap TwoViewGeometry.config values of pairs explained by a homography.
+_PANORAMIC = 5
+_PLANAR_OR_PANORAMIC = 6
+
+
+def focal_from_homographies(homographies: list[np.ndarray], width: int, height: int,
+                            min_pairs: int = 3, max_residual: float = 0.05,
+                            min_rotation_deg: float = 2.0) -> Optional[float]:
+    """Focal length (px) of a rotating camera from inter-image homographies.
+
+    For a camera rotating about its centre, H = K R K^-1 (COLMAP pixel convention here;
+    principal point assumed at the image centre, square pixels), so for the right f the
+    matrix M = K^-1 H K, scaled to unit determinant, is a rotation. Per pair f minimises
+    ||M M^T - I||; pairs whose best residual exceeds ``max_residual`` (not a rotation:
+    translation with a planar scene) or whose rotation is below ``min_rotation_deg``
+    (f unobservable) are ignored. Returns the median over the remaining pairs, or None
+    when fewer than ``min_pairs`` remain.
+    """
+    from scipy.optimize import minimize_scalar
+
+    C = np.array([[1.0, 0.0, width / 2.0], [0.0, 1.0, height / 2.0], [0.0, 0.0, 1.0]])
+    C_inv = np.linalg.inv(C)
+    size = max(width, height)
+
+    def normalized(f: float, Hc: np.ndarray) -> np.ndarray:
+        K = np.diag([f, f, 1.0])
+        M = np.diag([1.0 / f, 1.0 / f, 1.0]) @ Hc @ K
+        det = np.linalg.det(M)
+        return M / np.cbrt(det) if det > 0 else M * np.inf
+
+    focals = []
+    for Hm in homographies:
+        Hc = C_inv @ np.asarray(Hm, dtype=np.float64) @ C
+        if not np.all(np.isfinite(Hc)) or np.linalg.det(Hc) <= 0:
+            continue
+        def residual(log_f: float) -> float:
+            M = normalized(float(np.exp(log_f)), Hc)
+            return float(np.linalg.norm(M @ M.T - np.eye(3)))
+
+        res = minimize_scalar(residual, bounds=(np.log(0.2 * size), np.log(5.0 * size)), method="bounded")
+        f = float(np.exp(res.x))
+        if not np.isfinite(res.fun) or res.fun > max_residual:
+            continue
+        M = normalized(f, Hc)
+        angle = np.degrees(np.arccos(np.clip((np.trace(M) - 1.0) / 2.0, -1.0, 1.0)))
+        if angle < min_rotation_deg:
+            continue
+        focals.append(f)
+    if len(focals) < min_pairs:
+        return None
+    return float(np.median(focals))

@@ -1,0 +1,293 @@
+"""Frontends: shared helpers, ground-truth priors, COLMAP SfM priors, the VGGT wrapper,
+and ``make_frontend``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from colmap_vggtgs.config import FrontendSettings
+from colmap_vggtgs.errors import FrontendError, WeightsError
+from colmap_vggtgs.frontend import make_frontend
+from colmap_vggtgs.frontend.base import Frontend, make_window_local, shared_camera_from_K
+from colmap_vggtgs.frontend.synthetic import GroundTruthFrontend, PriorPerturbation
+from colmap_vggtgs.types import Frame
+
+
+def _rot_err_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1, 1))))
+
+
+def _relative_rotation_errors(est: np.ndarray, gt: np.ndarray) -> list[float]:
+    """Errors of R_i R_0^T (window-local rotations; frame 0 is the anchor of both)."""
+    return [_rot_err_deg(gt[i, :3, :3] @ gt[0, :3, :3].T, est[i, :3, :3] @ est[0, :3, :3].T)
+            for i in range(len(gt))]
+
+
+@pytest.fixture(scope="module")
+def orbit_seq():
+    from colmap_vggtgs.synthetic import make_sequence
+
+    return make_sequence(num_frames=12, width=320, height=240, trajectory="orbit", supersample=1)
+
+
+# --------------------------------------------------------------------------- helpers
+def test_shared_camera_averages_K_with_zero_distortion():
+    K = np.array([[[500, 0, 320], [0, 510, 240], [0, 0, 1]], [[520, 0, 322], [0, 530, 238], [0, 0, 1]]], float)
+    cam = shared_camera_from_K(K, 640, 480)
+    assert (cam.fx, cam.fy, cam.cx, cam.cy) == (510, 520, 321, 239)
+    assert np.all(cam.dist() == 0)
+    with pytest.raises(FrontendError):
+        shared_camera_from_K(np.full((1, 3, 3), np.inf), 640, 480)
+
+
+def test_make_window_local_anchors_identity():
+    rng = np.random.default_rng(0)
+    from scipy.spatial.transform import Rotation
+
+    T = np.tile(np.eye(4), (4, 1, 1))
+    T[:, :3, :3] = Rotation.random(4, random_state=1).as_matrix()
+    T[:, :3, 3] = rng.normal(size=(4, 3))
+    L = make_window_local(T)
+    assert np.allclose(L[0], np.eye(4))
+    # Relative poses are unchanged: L_i L_j^-1 = T_i T_j^-1.
+    assert np.allclose(L[2] @ np.linalg.inv(L[3]), T[2] @ np.linalg.inv(T[3]), atol=1e-12)
+
+
+# --------------------------------------------------------------------------- ground truth
+def test_ground_truth_frontend_exact(orbit_seq):
+    fe = GroundTruthFrontend(orbit_seq)
+    assert isinstance(fe, Frontend)
+    frames = orbit_seq.frames()[3:8]
+    prior = fe.infer(frames, orbit_seq.images[3:8])
+    gt = make_window_local(orbit_seq.cam_from_world[3:8])
+    assert prior.frame_indices == [3, 4, 5, 6, 7]
+    assert np.allclose(prior.cam_from_world, gt, atol=1e-12)
+    assert np.allclose(prior.depth, orbit_seq.depth[3:8])
+    assert np.allclose(prior.camera.K(), orbit_seq.camera.K()) and np.all(prior.camera.dist() == 0)
+    assert prior.valid.all() == (orbit_seq.depth[3:8] > 0).all()
+
+
+def test_ground_truth_frontend_perturbation(orbit_seq):
+    p = PriorPerturbation(focal_scale=1.08, pp_offset_frac=0.03, rot_noise_deg=1.0, trans_noise=0.01,
+                          depth_scale_err=0.05, depth_noise=0.02, window_scale=2.0, seed=3)
+    fe = GroundTruthFrontend(orbit_seq, p)
+    frames, imgs = orbit_seq.frames(), orbit_seq.images
+    prior = fe.infer(frames, imgs)
+    cam, W, H = orbit_seq.camera, 320, 240
+    assert prior.camera.fx == pytest.approx(1.08 * cam.fx) and prior.camera.fy == pytest.approx(1.08 * cam.fy)
+    assert prior.camera.cx == pytest.approx(cam.cx + 0.03 * W) and prior.camera.cy == pytest.approx(cam.cy + 0.03 * H)
+    assert np.all(prior.camera.dist() == 0)
+    gt = make_window_local(orbit_seq.cam_from_world)
+    assert np.allclose(prior.cam_from_world[0], np.eye(4))
+    errs = [_rot_err_deg(gt[i, :3, :3], prior.cam_from_world[i, :3, :3]) for i in range(1, 12)]
+    assert 0.2 < np.mean(errs) < 3.0  # |N(0, 1 deg)| has mean 0.8 deg
+    # Depth: window scale 2 times (1 + 5 %), per-pixel noise 2 % around it.
+    v = prior.valid
+    ratio = prior.depth[v] / orbit_seq.depth[v]
+    assert np.median(ratio) == pytest.approx(2.0 * 1.05, rel=2e-3)
+    assert np.std(ratio / np.median(ratio)) == pytest.approx(0.02, rel=0.1)
+    # Translations carry the window scale (plus 1 cm noise).
+    assert np.allclose(prior.cam_from_world[1:, :3, 3], 2.0 * gt[1:, :3, 3], atol=0.06)
+    # Deterministic per window, different across windows.
+    again = fe.infer(frames, imgs)
+    assert np.array_equal(again.depth, prior.depth)
+    other = fe.infer(frames[1:], imgs[1:])
+    assert not np.allclose(other.cam_from_world[1], make_window_local(prior.cam_from_world[1:])[1])
+
+
+# --------------------------------------------------------------------------- COLMAP
+@pytest.mark.slow
+def test_colmap_frontend_on_synthetic_orbit(orbit_seq):
+    from colmap_vggtgs.frontend.colmap import ColmapFrontend
+
+    fe = ColmapFrontend(FrontendSettings(colmap_max_features=2048))
+    prior = fe.infer(orbit_seq.frames(), orbit_seq.images)
+    assert prior.source == "colmap"
+    assert len(prior.frame_indices) >= 11
+    idx = prior.frame_indices
+    gt = orbit_seq.cam_from_world[idx]
+    assert np.allclose(prior.cam_from_world[0], np.eye(4))
+    assert max(_relative_rotation_errors(prior.cam_from_world, gt)) < 2.0
+    # Camera centres agree up to a similarity.
+    from colmap_vggtgs.geometry import se3_inverse, umeyama
+
+    c_est = se3_inverse(prior.cam_from_world)[:, :3, 3]
+    c_gt = se3_inverse(gt)[:, :3, 3]
+    sim = umeyama(c_est, c_gt)
+    resid = np.linalg.norm(sim.apply(c_est) - c_gt, axis=1)
+    assert resid.max() < 0.03 * np.linalg.norm(c_gt - c_gt.mean(0), axis=1).max() + 0.01
+    # Sparse depth matches GT up to the window scale.
+    v = prior.valid
+    assert v.sum() > 5000
+    g = orbit_seq.depth[idx]
+    scale = np.median(g[v] / prior.depth[v])
+    # Depth and camera-centre scales agree to about the focal error (~4 % here).
+    assert scale == pytest.approx(sim.s, rel=0.08)
+    assert np.median(np.abs(prior.depth[v] * scale - g[v]) / g[v]) < 0.05
+    assert np.all(prior.confidence[v] > 0)
+    # Focal length within 8 % of the truth (the GT lens has k1 = -0.25; the prior has none).
+    assert prior.camera.fx == pytest.approx(orbit_seq.camera.fx, rel=0.08)
+    assert np.all(prior.camera.dist() == 0)
+
+
+def test_colmap_frontend_total_failure_raises():
+    from colmap_vggtgs.frontend.colmap import ColmapFrontend
+
+    frames = [Frame(i, f"{i}.png", None, float(i)) for i in range(3)]
+    imgs = np.full((3, 120, 160, 3), 0.5, np.float32)
+    with pytest.raises(FrontendError, match="colmap frontend"):
+        ColmapFrontend(FrontendSettings(colmap_max_features=512)).infer(frames, imgs)
+
+
+def test_focal_from_homographies():
+    from scipy.spatial.transform import Rotation
+
+    from colmap_vggtgs.frontend.colmap import focal_from_homographies
+
+    W, H, f = 640, 480, 517.0
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
+    Rs = Rotation.from_rotvec(np.array([[0.1, 0, 0], [0, 0.15, 0], [0.05, -0.1, 0.02], [0, 0, 0.2]])).as_matrix()
+    hs = [K @ R @ np.linalg.inv(K) for R in Rs]
+    assert focal_from_homographies(hs, W, H) == pytest.approx(f, rel=1e-3)
+    # Pure in-plane rotation leaves f unobservable, as do too few pairs: no estimate.
+    assert focal_from_homographies(hs[3:], W, H) is None
+
+
+def _tum_window(shared_data: Path, n: int = 25):
+    import cv2
+
+    from colmap_vggtgs.config import KeyframeSettings
+    from colmap_vggtgs.keyframes import select_keyframes
+
+    paths = sorted((shared_data / "tum_fr1_rpy" / "rgb").glob("*.jpg"))[:90]
+    if len(paths) < 90:
+        pytest.skip("tum_fr1_rpy/rgb incomplete")
+    frames = [Frame(i, p.name, p, float(i)) for i, p in enumerate(paths)]
+    load = lambda f: cv2.cvtColor(cv2.imread(str(f.path)), cv2.COLOR_BGR2RGB).astype(np.float32) / 255  # noqa: E731
+    kf = select_keyframes(frames, load, KeyframeSettings())[:n]
+    return [frames[i] for i in kf], np.stack([load(frames[i]) for i in kf])
+
+
+@pytest.mark.slow
+def test_colmap_frontend_on_tum_fr1_rpy(shared_data):
+    import time
+
+    from colmap_vggtgs.frontend.colmap import ColmapFrontend
+
+    frames, imgs = _tum_window(shared_data)
+    fe = ColmapFrontend(FrontendSettings())
+    t = time.perf_counter()
+    prior = fe.infer(frames, imgs)
+    elapsed = time.perf_counter() - t
+    assert len(prior.frame_indices) >= 20, prior.frame_indices
+    assert prior.valid.sum() > 20000
+    # The rotation-based focal prior is close to the factory calibration (fx 517.3).
+    assert fe.focal_prior == pytest.approx(517.3, rel=0.05)
+    # fr1/rpy is rotation-dominated: relative rotations are what SfM must get right.
+    from scipy.spatial.transform import Rotation
+
+    gt = np.loadtxt(shared_data / "tum_fr1_rpy" / "groundtruth.txt", comments="#")
+    R_gt = []
+    for f in prior.names:
+        k = np.argmin(np.abs(gt[:, 0] - float(Path(f).stem)))
+        R_gt.append(Rotation.from_quat(gt[k, 4:8]).as_matrix().T)  # cam_from_world rotation
+    T_gt = np.tile(np.eye(4), (len(R_gt), 1, 1))
+    T_gt[:, :3, :3] = np.stack(R_gt)
+    assert np.median(_relative_rotation_errors(prior.cam_from_world, T_gt)) < 3.0
+    assert elapsed < 300
+
+
+# --------------------------------------------------------------------------- VGGT wrapper
+class _FakeVGGT:
+    """Returns fixed pose encodings and depth at the model-input size (no network)."""
+
+    def __init__(self, cam_from_world: np.ndarray, K_model: np.ndarray, depth_value: float):
+        self.T, self.K, self.d = cam_from_world, K_model, depth_value
+        self.seen = None
+
+    def __call__(self, x, autocast_dtype=None, frames_chunk_size=None):
+        from colmap_vggtgs.frontend.vggt import extri_intri_to_pose_encoding
+
+        S, _, h, w = x.shape
+        self.seen = (tuple(x.shape), autocast_dtype)
+        enc = extri_intri_to_pose_encoding(torch.as_tensor(self.T[:, :3, :4]), torch.as_tensor(self.K), (h, w))
+        return {"pose_enc": enc[None].float(), "depth": torch.full((1, S, h, w, 1), self.d),
+                "depth_conf": torch.full((1, S, h, w), 3.0)}
+
+
+def test_vggt_wrapper_decodes_and_rescales():
+    from scipy.spatial.transform import Rotation
+
+    from colmap_vggtgs.frontend.vggt_frontend import VGGTFrontend
+
+    S, W, H = 3, 640, 480
+    T = np.tile(np.eye(4), (S, 1, 1))
+    T[:, :3, :3] = Rotation.from_rotvec([[0.1, 0.2, 0.0], [0.0, 0.3, 0.1], [0.2, 0.0, -0.1]]).as_matrix()
+    T[:, :3, 3] = [[0.1, 0.0, 0.2], [0.3, -0.1, 0.0], [0.0, 0.2, 0.1]]
+    # Model input for 640x480 is 518x392 (width 518, height a multiple of 14).
+    f_model = 420.0
+    K_model = np.tile(np.array([[f_model, 0, 259.0], [0, f_model, 196.0], [0, 0, 1]]), (S, 1, 1))
+    fake = _FakeVGGT(T, K_model, 2.5)
+    fe = VGGTFrontend(FrontendSettings(), "cpu", model=fake)
+    frames = [Frame(i, f"{i}.png", None, float(i)) for i in range(S)]
+    prior = fe.infer(frames, np.random.default_rng(0).random((S, H, W, 3), dtype=np.float32))
+    assert fake.seen == ((S, 3, 392, 518), None)  # no autocast on CPU
+    assert np.allclose(prior.cam_from_world, make_window_local(T), atol=1e-5)
+    # K back at 640x480: per-axis scale 640/518 and 480/392, pixel-area convention.
+    sx, sy = W / 518, H / 392
+    assert prior.K[0, 0, 0] == pytest.approx(f_model * sx, rel=1e-5)
+    assert prior.K[0, 1, 1] == pytest.approx(f_model * sy, rel=1e-5)
+    assert prior.K[0, 0, 2] == pytest.approx((259.0 + 0.5) * sx - 0.5, abs=1e-3)
+    assert prior.K[0, 1, 2] == pytest.approx((196.0 + 0.5) * sy - 0.5, abs=1e-3)
+    assert prior.depth.shape == (S, H, W) and np.allclose(prior.depth[prior.valid], 2.5)
+    assert prior.valid.mean() > 0.99 and np.allclose(prior.confidence, 3.0)
+
+
+@pytest.mark.slow
+def test_vggt_wrapper_with_tiny_reference_model(vggt_reference):
+    from colmap_vggtgs.frontend.vggt import VGGTConfig, load_vggt
+    from colmap_vggtgs.frontend.vggt_frontend import VGGTFrontend
+
+    cfg = VGGTConfig.from_reference_json(vggt_reference / "tiny_config.json")
+    model = load_vggt(vggt_reference / "tiny_weights.safetensors", "cpu", config=cfg)
+    fe = VGGTFrontend(FrontendSettings(), "cpu", model=model)
+    frames = [Frame(i, f"{i}.png", None, float(i)) for i in range(2)]
+    imgs = np.random.default_rng(0).random((2, 90, 120, 3), dtype=np.float32)
+    prior = fe.infer(frames, imgs)
+    assert prior.source == "vggt" and prior.depth.shape == (2, 90, 120)
+    assert np.allclose(prior.cam_from_world[0], np.eye(4))
+    assert np.isfinite(prior.K).all() and prior.camera.width == 120
+    assert prior.valid.any() and np.all(prior.confidence >= 1.0 - 1e-6)  # depth_conf = 1 + exp(.)
+
+
+# --------------------------------------------------------------------------- make_frontend
+@pytest.fixture
+def no_weights(monkeypatch, tmp_path):
+    monkeypatch.delenv("COLMAP_VGGTGS_VGGT_WEIGHTS", raising=False)
+    for var in ("HF_HUB_CACHE", "HUGGINGFACE_HUB_CACHE"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("HF_HOME", str(tmp_path / "hf"))
+    monkeypatch.setenv("HOME", str(tmp_path))
+    return tmp_path
+
+
+def test_make_frontend_kinds(no_weights, orbit_seq, caplog):
+    import logging
+
+    from colmap_vggtgs.frontend.colmap import ColmapFrontend
+
+    assert isinstance(make_frontend(FrontendSettings(kind="colmap"), "cpu"), ColmapFrontend)
+    with caplog.at_level(logging.INFO, logger="colmap_vggtgs.frontend"):
+        fe = make_frontend(FrontendSettings(kind="auto"), "cpu")
+    assert isinstance(fe, ColmapFrontend)
+    assert "auto -> colmap" in caplog.text
+    with pytest.raises(WeightsError, match="--vggt-weights PATH.*COLMAP_VGGTGS_VGGT_WEIGHTS"):
+        make_frontend(FrontendSettings(kind="vggt"), "cpu")
+    with pytest.raises(WeightsError):
+        make_frontend(FrontendSettings(kind="auto", vggt_weights=str(no_weights / "missing.pt")), "cpu")
+    assert isinstance(make_frontend(FrontendSettings(kind="synthetic"), "cpu", sequence=orbit_seq),
+                      GroundTruthFrontend)
