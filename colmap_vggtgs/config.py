@@ -95,6 +95,7 @@ class BASettings:
     optimize_distortion: bool = True  # refine k1, k2, k3, p1, p2
     optimize_exposure: bool = True  # per-frame affine exposure
     exposure_stabilized: bool = False  # fix a_1 = b_1 = 0 (brightness reference)
+    exposure_on_render: bool = False  # compare exp(a) I_hat + b with I instead of I_hat with exp(a) I + b (paper)
     lr_means: float = 1.6e-4  # times the scene extent
     lr_quats: float = 1e-3
     lr_scales: float = 5e-3
@@ -163,7 +164,9 @@ class GNASettings:
 class LoopSettings:
     enabled: bool = True
     tau_r: float = 1.05  # retrieval distance threshold
-    tau_L: float = 1000.0  # accept only if the GNA loss is at most this
+    tau_L: float = 1000.0  # accept only if the GNA loss L* is at most this (paper value; with GNA's scene-radius
+    # normalisation L* is about -8 for a true overlap and +16 for another scene, so here it only catches
+    # diverged runs: GNA "success" (inlier fraction >= gna.min_inlier_fraction) is what rejects wrong scenes)
     tau_s: float = 0.20  # ... and |log(s*/s0)| at most this
     max_rotation_deg: float = 90.0  # reject bridges that disagree more with the sequential chain
     min_submap_gap: int = 2  # never match against the immediate predecessor
@@ -197,6 +200,7 @@ class TrackingSettings:
     lr_pose: float = 2e-3  # Adam step on the rotation (rad)
     lr_translation: float = 1e-3  # Adam step on the translation, as a fraction of the median rendered depth
     pyramid_levels: int = 2  # coarse-to-fine: iterations split over this many resolutions (factor 2)
+    optimizer: str = "adam"  # adam (iterations = steps) | lbfgs (iterations = function evaluations)
     lr_final_factor: float = 0.1  # learning rates decay exponentially to this fraction
     batch_size: int = 16  # frames per render call
     optimize_exposure: bool = True  # per-frame affine exposure (a, b), initialised from the previous keyframe
@@ -210,6 +214,7 @@ class TrackingSettings:
         _check(self.render_backend in ("auto", "gsplat", "torch"), "tracking.render_backend must be auto, gsplat or torch")
         _check(self.batch_size >= 1, "tracking.batch_size must be >= 1")
         _check(0 < self.lr_final_factor <= 1, "tracking.lr_final_factor must be in (0, 1]")
+        _check(self.optimizer in ("adam", "lbfgs"), "tracking.optimizer must be adam or lbfgs")
 
 
 @dataclass

@@ -1,0 +1,103 @@
+"""Camera-tied initialisation of the Sim(3) between two submaps that share an image.
+
+Paper, "Gaussian-Native Alignment (GNA) for Submaps", camera-tied initialisation:
+the shared image's two poses give the rotation R from the source frame B to the
+reference frame A, identity-pixel depth correspondences give the initial scale s0,
+and the two camera centres c_A, c_B give the translation t0 = c_A - s0 R c_B.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from ..errors import AlignmentError
+from ..geometry import Sim3
+from ..types import SubmapResult
+
+log = logging.getLogger(__name__)
+
+
+def camera_center(cam_from_world: np.ndarray) -> np.ndarray:
+    """[3] centre (in the pose's world frame) of a [4, 4] cam_from_world."""
+    T = np.asarray(cam_from_world, dtype=np.float64)
+    return -T[:3, :3].T @ T[:3, 3]
+
+
+def depth_ratio_scale(depth_a: np.ndarray, depth_b: np.ndarray, min_pixels: int = 50) -> tuple[float, int]:
+    """Robust scale ``s`` with depth_a ~ s depth_b over pixels valid (> 0) in both.
+
+    ``depth_a``, ``depth_b``: [H, W] z-depth of the same image in two frames (any units).
+    Returns the median of the per-pixel ratios (taken in log space, so it is symmetric:
+    swapping a and b gives 1/s) and the number of pixels used. When the two maps have
+    different sizes, ``depth_b`` is resampled (nearest) to ``depth_a``'s grid.
+    """
+    da = np.asarray(depth_a, dtype=np.float64)
+    db = np.asarray(depth_b, dtype=np.float64)
+    if da.ndim != 2 or db.ndim != 2:
+        raise AlignmentError(f"expected two [H, W] depth maps, got {da.shape} and {db.shape}")
+    if da.shape != db.shape:
+        import cv2
+
+        db = cv2.resize(db, (da.shape[1], da.shape[0]), interpolation=cv2.INTER_NEAREST)
+    valid = np.isfinite(da) & np.isfinite(db) & (da > 0) & (db > 0)
+    n = int(valid.sum())
+    if n < min_pixels:
+        raise AlignmentError(
+            f"only {n} pixels have depth in both views (need {min_pixels}); "
+            "the shared image is not covered by both submaps' Gaussians")
+    lr = np.log(da[valid]) - np.log(db[valid])
+    return float(np.exp(np.median(lr))), n
+
+
+def camera_tied_from_views(cam_from_a: np.ndarray, depth_a: np.ndarray,
+                           cam_from_b: np.ndarray, depth_b: np.ndarray) -> tuple[Sim3, float]:
+    """``a_from_b`` Sim(3) from one image seen in two frames a and b.
+
+    ``cam_from_a``, ``cam_from_b``: [4, 4] the image's rigid pose in frame a resp. b;
+    ``depth_a``, ``depth_b``: [H, W] its z-depth in a's resp. b's units (0 = unknown).
+    Rotation R = R_a^T R_b, s0 = median depth ratio, t0 = c_a - s0 R c_b.
+    Returns (a_from_b, s0).
+    """
+    Ta = np.asarray(cam_from_a, dtype=np.float64)
+    Tb = np.asarray(cam_from_b, dtype=np.float64)
+    R = Ta[:3, :3].T @ Tb[:3, :3]
+    s0, _ = depth_ratio_scale(depth_a, depth_b)
+    t0 = camera_center(Ta) - s0 * R @ camera_center(Tb)
+    return Sim3(s0, R, t0), s0
+
+
+def find_shared_frames(ref: SubmapResult, src: SubmapResult) -> tuple[int, int]:
+    """Local indices (in ref, in src) of the keyframe both submaps contain.
+
+    With overlap O = 1 this is ref's last and src's first keyframe; when several are
+    shared the latest in ref is taken.
+    """
+    pos_src = {fi: k for k, fi in enumerate(src.frame_indices)}
+    for k in range(len(ref.frame_indices) - 1, -1, -1):
+        fi = ref.frame_indices[k]
+        if fi in pos_src:
+            return k, pos_src[fi]
+    raise AlignmentError(f"submaps {ref.index} and {src.index} share no keyframe "
+                         f"(ref frames {ref.frame_indices[:3]}..., src frames {src.frame_indices[:3]}...)")
+
+
+def camera_tied_init(ref: SubmapResult, src: SubmapResult, shared_ref: int | None = None,
+                     shared_src: int | None = None) -> tuple[Sim3, float]:
+    """Camera-tied ``ref_from_src`` Sim(3) of two submaps sharing a keyframe.
+
+    ``shared_ref`` / ``shared_src``: the shared keyframe's local index in ``ref`` / ``src``
+    (found from the frame indices when None). Uses the BA poses ``cam_from_world``
+    (submap frames) and rendered depths ``SubmapResult.depth`` [S, H, W] of that image.
+    Returns (ref_from_src, s0): x_ref = s0 R x_src + t0 with t0 = c_ref - s0 R c_src,
+    so the shared camera centres coincide.
+    """
+    if shared_ref is None or shared_src is None:
+        a, b = find_shared_frames(ref, src)
+        shared_ref = a if shared_ref is None else shared_ref
+        shared_src = b if shared_src is None else shared_src
+    sim, s0 = camera_tied_from_views(ref.cam_from_world[shared_ref], ref.depth[shared_ref],
+                                     src.cam_from_world[shared_src], src.depth[shared_src])
+    log.debug("camera-tied init submap %d <- %d: s0 = %.4f", ref.index, src.index, s0)
+    return sim, s0

@@ -1,0 +1,275 @@
+"""Non-keyframe pose estimation against fixed Gaussian submaps.
+
+Paper, "Other Implementation Details / Non-keyframe pose estimation": after mapping and the
+Sim(3) pose graph, every non-keyframe is localised against the local submap with the latest
+starting keyframe at or before it (not a merged map); with the Gaussians and calibration
+fixed, its pose is optimised in SE(3) for ``TrackingSettings.iterations`` iterations.
+
+Per frame: the pose is initialised in the submap frame by interpolating the two neighbouring
+keyframes of that submap (SLERP on the rotation, linear on the camera centre, by timestamp),
+then refined by Adam on a left-multiplicative twist (as ``PoseParameters``, with separate
+rotation / translation step sizes and a coarse-to-fine pyramid) minimising the
+photometric L1 between the rendered image and the exposure-compensated frame
+exp(a) I + b (per-frame affine exposure, initialised from the previous keyframe), over pixels
+the submap covers (alpha > ``min_alpha``) that are not near-black border. Frames of one
+submap are optimised ``batch_size`` at a time in one render call. A frame whose loss ends
+above its initial loss keeps the interpolated pose. Keyframes keep their BA poses.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Callable, Mapping, Optional, Sequence
+
+import numpy as np
+import torch
+
+from .camera import Camera
+from .config import TrackingSettings
+from .geometry import Sim3
+from .types import Frame, Gaussians, SubmapResult
+
+log = logging.getLogger(__name__)
+
+
+def keyframe_poses_from_submaps(submaps: Sequence[SubmapResult],
+                                world_from_submap: Sequence[Sim3]) -> dict[int, np.ndarray]:
+    """World ``cam_from_world`` [4, 4] of every keyframe (by input frame index).
+
+    A keyframe in two submaps (the overlap keyframe) takes its pose from the later one, the
+    submap whose first keyframe is the latest at or before it (the rule tracking uses too).
+    """
+    out: dict[int, np.ndarray] = {}
+    for sm, G in zip(submaps, world_from_submap):
+        world = G.transform_cam_from_world(np.asarray(sm.cam_from_world, np.float64))
+        for fi, T in zip(sm.frame_indices, world):
+            out[int(fi)] = T
+    return out
+
+
+def submap_for_frame(frame_index: int, submaps: Sequence[SubmapResult]) -> int:
+    """Index of the submap whose first keyframe is the latest at or before ``frame_index``
+    (submap 0 for frames before every keyframe)."""
+    best = 0
+    best_first = None
+    for k, sm in enumerate(submaps):
+        first = min(sm.frame_indices)
+        if first <= frame_index and (best_first is None or first >= best_first):
+            best, best_first = k, first
+    return best
+
+
+def interpolate_pose(T_a: np.ndarray, T_b: np.ndarray, alpha: float) -> np.ndarray:
+    """cam_from_world between two poses: SLERP on the rotation, linear on the camera centre.
+
+    ``alpha`` = 0 gives T_a, 1 gives T_b (values outside [0, 1] extrapolate linearly)."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    Ra, Rb = T_a[:3, :3], T_b[:3, :3]
+    ca, cb = -Ra.T @ T_a[:3, 3], -Rb.T @ T_b[:3, 3]
+    a = float(np.clip(alpha, 0.0, 1.0))
+    rots = Rotation.from_matrix(np.stack([Ra.T, Rb.T]))  # world_from_cam rotations
+    R_wc = Slerp([0.0, 1.0], rots)([a]).as_matrix()[0]
+    c = (1 - alpha) * ca + alpha * cb
+    T = np.eye(4)
+    T[:3, :3] = R_wc.T
+    T[:3, 3] = -R_wc.T @ c
+    return T
+
+
+def _photometric_mask(target: torch.Tensor, alpha: torch.Tensor, settings: TrackingSettings) -> torch.Tensor:
+    not_black = (target > settings.black_threshold).any(-1)
+    return not_black & (alpha > settings.min_alpha)
+
+
+def refine_poses(gaussians: Gaussians, camera: Camera, images: torch.Tensor, cam_from_submap: torch.Tensor,
+                 settings: TrackingSettings, exposure: Optional[torch.Tensor] = None,
+                 sh_degree: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Refine C camera poses against fixed Gaussians (one render call per iteration).
+
+    ``gaussians``: the submap's Gaussians (submap frame, on the working device);
+    ``camera``: its calibration at the images' size; ``images`` [C, H, W, 3] float in [0, 1];
+    ``cam_from_submap`` [C, 4, 4] initial poses; ``exposure`` [C, 2] initial (a, b).
+    Returns (refined cam_from_submap [C, 4, 4], exposure [C, 2], initial loss [C], final loss [C]),
+    losses at full resolution. Frames whose loss did not decrease keep their initial pose.
+
+    The pose is T = se3_exp(xi) T0 with xi = (v, w) (the left-multiplicative increment of
+    ``PoseParameters``), held as its own parameter so that rotation (``lr_pose``, rad) and
+    translation (``lr_translation`` times the median rendered depth) get separate Adam steps.
+    The iterations are split over ``pyramid_levels`` resolutions (coarse to fine, factor 2).
+    """
+    import torch.nn.functional as F
+
+    from .geometry import se3_exp
+    from .render import render
+
+    dev = gaussians.means.device
+    dtype = gaussians.means.dtype
+    C, H, W = images.shape[:3]
+    if (W, H) != (camera.width, camera.height):
+        raise ValueError(f"images are {W}x{H} but the submap camera is {camera.width}x{camera.height}")
+    g = gaussians.detach()
+    target_full = images.to(device=dev, dtype=dtype)
+    T0 = cam_from_submap.to(device=dev, dtype=torch.float64)
+    expo_init = torch.zeros(C, 2, dtype=dtype, device=dev) if exposure is None else exposure.to(dev, dtype)
+    expo = torch.nn.Parameter(expo_init.clone())
+
+    levels = []  # (factor, width, height, calib, target)
+    for lv in range(max(int(settings.pyramid_levels), 1) - 1, -1, -1):
+        f = 2 ** lv
+        w, h = W // f, H // f
+        if lv and (w < 16 or h < 12):
+            continue
+        cam = camera if f == 1 else camera.scaled(w, h)
+        tgt = target_full if f == 1 else F.avg_pool2d(
+            target_full[:, : h * f, : w * f].permute(0, 3, 1, 2), f).permute(0, 2, 3, 1)
+        levels.append((w, h, torch.as_tensor(cam.params(), dtype=dtype, device=dev), tgt))
+
+    def losses(T, level, with_depth=False):
+        w, h, calib, target = level
+        out = render(g, T.to(dtype), calib, w, h, sh_degree=sh_degree, backend=settings.render_backend)
+        tgt = torch.exp(expo[:, 0])[:, None, None, None] * target + expo[:, 1][:, None, None, None]
+        mask = _photometric_mask(target, out.alpha.detach(), settings).to(dtype)
+        l1 = ((out.rgb - tgt).abs().mean(-1) * mask).sum((1, 2)) / mask.sum((1, 2)).clamp_min(1.0)
+        if with_depth:
+            d = out.depth.detach()[out.alpha.detach() > settings.min_alpha]
+            return l1, (float(d.median()) if d.numel() else 1.0)
+        return l1
+
+    with torch.no_grad():
+        loss0, med_depth = losses(T0, levels[-1], with_depth=True)
+    lr_t = settings.lr_translation * med_depth
+    step = torch.tensor([lr_t] * 3 + [settings.lr_pose] * 3, dtype=torch.float64, device=dev)
+    # Adam with unit lr on xi / step: per-coordinate steps of about step (rad, submap units)
+    z = torch.nn.Parameter(torch.zeros(C, 6, dtype=torch.float64, device=dev))
+    groups = [{"params": [z], "lr": 1.0}]
+    if settings.optimize_exposure:
+        groups.append({"params": [expo], "lr": settings.lr_exposure})
+    opt = torch.optim.Adam(groups)
+    n_it = max(int(settings.iterations), 0)
+    gamma = settings.lr_final_factor ** (1.0 / max(n_it, 1))
+    sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma)
+    pose = lambda: se3_exp(z * step) @ T0  # noqa: E731
+    per_level = [n_it // len(levels)] * len(levels)
+    per_level[-1] += n_it - sum(per_level)
+    for level, n in zip(levels, per_level):
+        if n <= 0:
+            continue
+        if settings.optimizer == "lbfgs":
+            # quasi-Newton on the scaled twist (+ exposure): follows the rotation/translation
+            # valley far better than Adam; n counts function evaluations
+            params = [z] + ([expo] if settings.optimize_exposure else [])
+            lb = torch.optim.LBFGS(params, lr=1.0, max_iter=n, max_eval=n, history_size=20,
+                                   tolerance_grad=1e-12, tolerance_change=1e-14, line_search_fn="strong_wolfe")
+
+            def closure(level=level):
+                lb.zero_grad(set_to_none=True)
+                loss = losses(pose(), level).sum()
+                loss.backward()
+                return loss
+
+            lb.step(closure)
+            continue
+        for _ in range(n):
+            opt.zero_grad(set_to_none=True)
+            losses(pose(), level).sum().backward()
+            opt.step()
+            sched.step()
+    with torch.no_grad():
+        T = pose()
+        loss1 = losses(T, levels[-1])
+        bad = ~(loss1 <= loss0)
+        T = torch.where(bad[:, None, None], T0, T)
+        e = torch.where(bad[:, None], expo_init, expo.detach())
+    return T.detach(), e.detach(), loss0.detach(), loss1.detach()
+
+
+def track_frames(frames: Sequence[Frame], load_image: Callable[[Frame], np.ndarray],
+                 keyframe_poses_world: Optional[Mapping[int, np.ndarray]], submaps: Sequence[SubmapResult],
+                 world_from_submap: Sequence[Sim3], settings: TrackingSettings,
+                 device: torch.device | str = "cpu", progress: Optional[Callable[[int, int], None]] = None
+                 ) -> np.ndarray:
+    """World poses of every input frame.
+
+    ``frames``: all N input frames (``Frame.index`` = position); ``load_image(frame)`` returns
+    [H, W, 3] float32 RGB in [0, 1] (resized to the submap's working resolution if needed);
+    ``keyframe_poses_world``: {frame index: [4, 4] world cam_from_world} of the keyframes
+    (None: :func:`keyframe_poses_from_submaps`); ``submaps`` with their optimised
+    ``world_from_submap`` (x_world = s R x_submap + t).
+    Returns cam_from_world [N, 4, 4] float64 in the world frame (rigid; world units).
+    With ``settings.enabled`` False the interpolated poses are returned unrefined.
+    """
+    if len(submaps) != len(world_from_submap):
+        raise ValueError(f"{len(submaps)} submaps but {len(world_from_submap)} world_from_submap transforms")
+    if not submaps:
+        raise ValueError("track_frames needs at least one submap")
+    kf_world = dict(keyframe_poses_world) if keyframe_poses_world is not None else \
+        keyframe_poses_from_submaps(submaps, world_from_submap)
+    N = len(frames)
+    out = np.zeros((N, 4, 4))
+    todo: dict[int, list[tuple[int, np.ndarray, np.ndarray]]] = {}  # submap -> (pos, init T_sub, expo)
+    ts = {f.index: f.timestamp for f in frames}
+    for pos, fr in enumerate(frames):
+        if fr.index in kf_world:
+            out[pos] = kf_world[fr.index]
+            continue
+        k = submap_for_frame(fr.index, submaps)
+        sm = submaps[k]
+        order = np.argsort(sm.frame_indices)
+        kfi = np.asarray(sm.frame_indices)[order]
+        prev = np.nonzero(kfi <= fr.index)[0]
+        nxt = np.nonzero(kfi > fr.index)[0]
+        if len(prev) and len(nxt):
+            a, b = order[prev[-1]], order[nxt[0]]
+            ta, tb = ts.get(sm.frame_indices[a], sm.frame_indices[a]), ts.get(sm.frame_indices[b], sm.frame_indices[b])
+            alpha = (fr.timestamp - ta) / (tb - ta) if tb != ta else 0.5
+            if not np.isfinite(alpha):
+                alpha = (fr.index - sm.frame_indices[a]) / max(sm.frame_indices[b] - sm.frame_indices[a], 1)
+            T = interpolate_pose(sm.cam_from_world[a], sm.cam_from_world[b], alpha)
+            e = np.asarray(sm.exposure[a], np.float64)
+        else:
+            a = order[prev[-1]] if len(prev) else order[nxt[0]]
+            T = np.asarray(sm.cam_from_world[a], np.float64)
+            e = np.asarray(sm.exposure[a], np.float64)
+        todo.setdefault(k, []).append((pos, T, e))
+    n_total = sum(len(v) for v in todo.values())
+    done = 0
+    t0 = time.time()
+    stats = []
+    for k, items in sorted(todo.items()):
+        sm, G = submaps[k], world_from_submap[k]
+        g = sm.gaussians.to(device) if settings.enabled else None
+        for s in range(0, len(items), max(settings.batch_size, 1)):
+            chunk = items[s:s + settings.batch_size]
+            T_init = np.stack([c[1] for c in chunk])
+            if settings.enabled:
+                imgs = np.stack([_load(load_image, frames[c[0]], sm.camera) for c in chunk])
+                expo = torch.as_tensor(np.stack([c[2] for c in chunk]))
+                T_ref, _, l0, l1 = refine_poses(g, sm.camera, torch.as_tensor(imgs), torch.as_tensor(T_init),
+                                                settings, expo)
+                T_sub = T_ref.cpu().numpy().astype(np.float64)
+                stats.append((l0.cpu().numpy(), l1.cpu().numpy()))
+            else:
+                T_sub = T_init
+            world = G.transform_cam_from_world(T_sub)
+            for (pos, _, _), Tw in zip(chunk, world):
+                out[pos] = Tw
+            done += len(chunk)
+            if progress is not None:
+                progress(done, n_total)
+    if stats:
+        l0 = np.concatenate([s[0] for s in stats])
+        l1 = np.concatenate([s[1] for s in stats])
+        log.info("tracked %d non-keyframes in %.1f s: photometric L1 %.4f -> %.4f (median)", n_total,
+                 time.time() - t0, float(np.median(l0)), float(np.median(l1)))
+    return out
+
+
+def _load(load_image, frame: Frame, camera: Camera) -> np.ndarray:
+    img = np.asarray(load_image(frame), dtype=np.float32)
+    if img.shape[:2] != (camera.height, camera.width):
+        import cv2
+
+        img = cv2.resize(img, (camera.width, camera.height), interpolation=cv2.INTER_AREA)
+    return img

@@ -1,0 +1,263 @@
+"""Camera-tied init, GNA, loop retrieval, bridges and verification on synthetic ground truth.
+
+Submaps are built directly from ground truth: Gaussians on the true surface (back-projected
+GT depth of a set of frames), isotropic covariances from the local pixel footprint, rendered
+depths = GT depth, each submap in its first camera's frame times its own scale.
+"""
+
+from __future__ import annotations
+
+
+import numpy as np
+import pytest
+import torch
+
+from colmap_vggtgs.align.gna import align_consecutive, gna_refine
+from colmap_vggtgs.align.init import camera_tied_from_views, camera_tied_init, find_shared_frames
+from colmap_vggtgs.align.loops import colmap_bridge, verify_loop, vggt_bridge
+from colmap_vggtgs.align.retrieval import LoopCandidate, VLADDescriptor, descriptor_distances, find_loop_candidates
+from colmap_vggtgs.camera import backproject_depth
+from colmap_vggtgs.config import GNASettings, LoopSettings
+from colmap_vggtgs.geometry import Sim3, rotation_angle_deg, se3_inverse
+from colmap_vggtgs.types import Gaussians, SubmapResult, WindowPrior
+
+SH_C0 = 0.28209479177387814
+# GNA on at most 2000 Gaussians a side keeps the tests fast (the default is 4000)
+GNA = GNASettings(max_gaussians=2000)
+
+
+def gt_submap(seq, idx, scale=1.0, stride=4, index=0, size_factor=0.5, colors=False) -> SubmapResult:
+    """A SubmapResult of frames ``idx`` of a SyntheticSequence, in the frame of camera idx[0]
+    with lengths multiplied by ``scale``."""
+    T0 = seq.cam_from_world[idx[0]]
+    cams = np.stack([seq.cam_from_world[i] @ se3_inverse(T0) for i in idx])
+    cams[:, :3, 3] *= scale
+    params = torch.as_tensor(seq.camera.params())
+    pts, sizes, cols = [], [], []
+    for k, i in enumerate(idx):
+        P = backproject_depth(torch.as_tensor(seq.depth[i]).double(), params, stride).reshape(-1, 3).numpy()
+        z = P[:, 2]
+        ok = np.isfinite(z) & (z > 0)
+        wfc = se3_inverse(cams[k])
+        pts.append((P[ok] * scale) @ wfc[:3, :3].T + wfc[:3, 3])
+        sizes.append(size_factor * stride * z[ok] * scale / seq.camera.fx)
+        cols.append(seq.images[i][::stride, ::stride].reshape(-1, 3)[ok])
+    means = torch.as_tensor(np.concatenate(pts))
+    N = len(means)
+    sh = (torch.as_tensor(np.concatenate(cols)).double() - 0.5) / SH_C0 if colors else torch.zeros(N, 3).double()
+    g = Gaussians(means, torch.tensor([[1.0, 0, 0, 0]]).double().repeat(N, 1),
+                  torch.log(torch.as_tensor(np.concatenate(sizes)))[:, None].repeat(1, 3),
+                  torch.full((N,), 3.0).double(), sh, torch.zeros(N, 0, 3).double(),
+                  observations=torch.ones(N).double())
+    depth = np.stack([seq.depth[i] * scale for i in idx]).astype(np.float32)
+    depth[~np.isfinite(depth)] = 0
+    return SubmapResult(index=index, frame_indices=list(idx), names=[seq.names[i] for i in idx],
+                        cam_from_world=cams, camera=seq.camera, gaussians=g,
+                        exposure=np.zeros((len(idx), 2)), depth=depth, prior_camera=seq.camera)
+
+
+def gt_world_from_submap(seq, sm: SubmapResult, scale: float) -> Sim3:
+    """GT world_from_submap of a :func:`gt_submap` (x_world = (1/scale) R0^T (x - scale t0))."""
+    T0 = seq.cam_from_world[sm.frame_indices[0]]
+    sub_from_world = Sim3(scale, T0[:3, :3], scale * T0[:3, 3])
+    return sub_from_world.inverse()
+
+
+@pytest.fixture(scope="module")
+def orbit():
+    from colmap_vggtgs.synthetic import make_sequence
+
+    return make_sequence(12, trajectory="orbit", supersample=1)
+
+
+@pytest.fixture(scope="module")
+def other():
+    from colmap_vggtgs.synthetic import make_sequence
+
+    return make_sequence(12, trajectory="orbit", supersample=1, scene="other")
+
+
+@pytest.fixture(scope="module")
+def loop_seq():
+    from colmap_vggtgs.synthetic import make_sequence
+
+    return make_sequence(40, trajectory="loop", supersample=1)  # frame 39 revisits frame 0
+
+
+def _sim3_close(a: Sim3, b: Sim3, rot_deg=0.05, rel_s=1e-3, trans=1e-3):
+    assert rotation_angle_deg(a.R @ b.R.T) < rot_deg
+    assert a.s == pytest.approx(b.s, rel=rel_s)
+    assert np.linalg.norm(a.t - b.t) < trans
+
+
+# ---------------------------------------------------------------------------
+# Camera-tied initialisation
+# ---------------------------------------------------------------------------
+def test_camera_tied_init_matches_ground_truth(orbit):
+    A = gt_submap(orbit, list(range(0, 7)), 1.0, index=0)
+    B = gt_submap(orbit, list(range(6, 12)), 1.1, index=1)
+    assert find_shared_frames(A, B) == (6, 0)
+    init, s0 = camera_tied_init(A, B, 6, 0)
+    gt = gt_world_from_submap(orbit, A, 1.0).inverse() @ gt_world_from_submap(orbit, B, 1.1)
+    assert s0 == pytest.approx(1 / 1.1, rel=1e-5)
+    _sim3_close(init, gt, rot_deg=1e-6, rel_s=1e-5, trans=1e-5)
+    # the shared camera centres coincide: t0 = c_A - s0 R c_B
+    c_a = -A.cam_from_world[6][:3, :3].T @ A.cam_from_world[6][:3, 3]
+    assert np.allclose(init.apply(np.zeros(3)), c_a, atol=1e-9)  # c_B = 0 (B's first camera)
+
+
+def test_depth_ratio_is_robust_to_outliers_and_missing_pixels():
+    rng = np.random.default_rng(0)
+    d = rng.uniform(1, 3, (40, 50))
+    d2 = d * 0.8
+    d2[:5] = rng.uniform(0, 10, (5, 50))  # 10 % garbage
+    d2[10:15] = 0  # unknown
+    sim, s0 = camera_tied_from_views(np.eye(4), d, np.eye(4), d2)
+    assert s0 == pytest.approx(1.25, rel=0.02)
+
+
+# ---------------------------------------------------------------------------
+# GNA
+# ---------------------------------------------------------------------------
+@pytest.mark.parametrize("perturb", [1.1, 1 / 1.1])
+def test_gna_recovers_ten_percent_scale_error(orbit, perturb):
+    """Two submaps with a 10 % relative scale (B scaled by 1.1) and s0 off by a further 10 %:
+    GNA recovers the true relative scale within 1 %."""
+    A = gt_submap(orbit, list(range(0, 7)), 1.0, index=0)
+    B = gt_submap(orbit, list(range(6, 12)), 1.1, index=1)
+    init, s0 = camera_tied_init(A, B)
+    s_true = 1 / 1.1
+    s_bad = s0 * perturb
+    res = gna_refine(A, B, Sim3(s_bad, init.R, init.t), s_bad, GNA, "sequential")
+    assert res.success and res.improved
+    assert abs(res.s_star / s_true - 1) < 0.01, res.s_star
+    assert res.ref_from_src.s == pytest.approx(res.s_star)
+    assert res.loss < res.loss_init
+    # the pivot (the shared camera centre) stays fixed: t = c_A - s R c_B with c_B = 0
+    assert np.allclose(res.ref_from_src.t, init.t, atol=1e-9)
+    assert res.n_ref >= GNA.min_selected and res.n_src >= GNA.min_selected
+
+
+def test_align_consecutive_keeps_a_correct_scale(orbit):
+    A = gt_submap(orbit, list(range(0, 7)), 1.0, index=0)
+    B = gt_submap(orbit, list(range(6, 12)), 0.7, index=1)
+    res = align_consecutive(A, B, GNA)
+    assert res.kept_scale == pytest.approx(1 / 0.7, rel=0.005)
+    gt = gt_world_from_submap(orbit, A, 1.0).inverse() @ gt_world_from_submap(orbit, B, 0.7)
+    _sim3_close(res.ref_from_src, gt, rot_deg=1e-5, rel_s=0.005, trans=0.01)
+
+
+def test_gna_fails_without_overlap(orbit):
+    A = gt_submap(orbit, list(range(0, 3)), 1.0, index=0)
+    B = gt_submap(orbit, list(range(6, 12)), 1.0, index=1)
+    # anchor view of A (frame 0) is supported nowhere B's Gaussians land when B is far away
+    far = Sim3(1.0, np.eye(3), np.array([0.0, 0.0, -50.0]))
+    res = gna_refine(A, B, far, 1.0, GNASettings(), "sequential", anchor_ref=0, anchor_src=0)
+    assert not res.success
+    assert res.kept_scale == 1.0
+
+
+# ---------------------------------------------------------------------------
+# Loop verification
+# ---------------------------------------------------------------------------
+def _cand(q=3, m=0, qf=0, mf=6, d=0.5):
+    return LoopCandidate(query_submap=q, query_frame=qf, matched_submap=m, matched_frame=mf, distance=d)
+
+
+def test_verifier_accepts_true_loop_and_rejects_other_scene(orbit, other):
+    from colmap_vggtgs.align.loops import BridgeResult
+
+    A = gt_submap(orbit, list(range(0, 7)), 1.0, index=0)
+    B_true = gt_submap(orbit, list(range(6, 12)), 1.1, index=3)
+    B_other = gt_submap(other, list(range(6, 12)), 1.1, index=3)
+    settings = LoopSettings()
+    results = {}
+    for name, B in (("true", B_true), ("other", B_other)):
+        # the bridge ties B's first frame to A's frame 6 (as a joint inference on that image would)
+        T, s0 = camera_tied_from_views(A.cam_from_world[6], A.depth[6], B.cam_from_world[0], B.depth[0])
+        bridge = BridgeResult(T, "vggt", query_frame=0, matched_frame=6)
+        results[name] = verify_loop(_cand(), bridge, A, B, T, GNA, settings)
+    good, bad = results["true"], results["other"]
+    assert good.accepted, good.reason
+    assert good.edge is not None and good.edge.kind == "loop" and (good.edge.i, good.edge.j) == (0, 3)
+    assert good.edge.i_from_j is good.bridge.matched_from_query  # the bridge transform is kept
+    assert good.loss <= settings.tau_L and good.delta_s <= settings.tau_s
+    assert not bad.accepted, bad.reason
+    assert bad.edge is None
+    assert good.gna.inlier_fraction > bad.gna.inlier_fraction + 0.3
+
+
+def test_verifier_rotation_consistency_check(orbit):
+    from colmap_vggtgs.align.loops import BridgeResult
+    from scipy.spatial.transform import Rotation
+
+    A = gt_submap(orbit, list(range(0, 7)), 1.0, index=0)
+    B = gt_submap(orbit, list(range(6, 12)), 1.0, index=3)
+    T, _ = camera_tied_from_views(A.cam_from_world[6], A.depth[6], B.cam_from_world[0], B.depth[0])
+    flipped = Sim3(T.s, T.R @ Rotation.from_euler("y", 120, degrees=True).as_matrix(), T.t)
+    res = verify_loop(_cand(), BridgeResult(T, "vggt", 0, 6), A, B, flipped, GNA, LoopSettings())
+    assert not res.accepted and not res.checks["rotation_ok"] and res.checks["gna_success"]
+    assert res.rotation_diff_deg == pytest.approx(120, abs=1e-6)
+
+
+# ---------------------------------------------------------------------------
+# Retrieval
+# ---------------------------------------------------------------------------
+def test_retrieval_finds_revisit_and_excludes_predecessor(loop_seq, other):
+    windows = [list(range(k, min(k + 8, 40))) for k in range(0, 39, 7)]  # overlap of one frame
+    vlad = VLADDescriptor(max_features=600)
+    all_desc = vlad.fit_describe(loop_seq.images)
+    desc = [all_desc[w] for w in windows]
+    q = len(windows) - 1
+    settings = LoopSettings()
+    cand = find_loop_candidates(desc, q, settings)
+    assert cand is not None
+    assert cand.matched_submap == 0  # the true revisit (frame 39 = frame 0)
+    assert windows[q][cand.query_frame] == 39 and windows[0][cand.matched_frame] == 0
+    assert cand.distance < settings.tau_r
+    # the predecessor shares the query's overlap keyframe (distance 0) but is excluded
+    assert descriptor_distances(desc[q][:1], desc[q - 1][-1:])[0, 0] < 1e-5
+    for k in range(1, q):  # intermediate submaps without a revisit find nothing
+        c = find_loop_candidates(desc, k, settings)
+        assert c is None or c.matched_submap <= k - 2
+    # views of a different scene are no loop
+    d_other = vlad.describe(other.images[::3])
+    assert descriptor_distances(d_other, all_desc).min() > settings.tau_r
+    assert find_loop_candidates(desc[:-1] + [d_other], q, settings) is None
+
+
+# ---------------------------------------------------------------------------
+# Bridges
+# ---------------------------------------------------------------------------
+def test_colmap_bridge_recovers_relative_sim3(loop_seq):
+    """PnP bridge between the revisit frame 38 (query submap) and frame 1 (matched submap)."""
+    M = gt_submap(loop_seq, [0, 1, 2, 3], 1.0, index=0)
+    Q = gt_submap(loop_seq, [35, 36, 37, 38], 1.3, index=5)
+    res = colmap_bridge(Q, loop_seq.images[38], 3, M, loop_seq.images[1], 1)
+    assert res.ok, res.message
+    gt = gt_world_from_submap(loop_seq, M, 1.0).inverse() @ gt_world_from_submap(loop_seq, Q, 1.3)
+    _sim3_close(res.matched_from_query, gt, rot_deg=1.0, rel_s=0.03, trans=0.05)
+    assert res.num_inliers >= 30
+
+
+def test_vggt_bridge_with_ground_truth_frontend(loop_seq):
+    """The VGGT bridge plumbing with a frontend returning GT (in its own frame and scale)."""
+    M = gt_submap(loop_seq, [0, 1, 2, 3], 1.0, index=0)
+    Q = gt_submap(loop_seq, [35, 36, 37, 38], 1.3, index=5)
+    frames = loop_seq.frames()
+
+    def infer(frs, images):
+        idx = [f.index for f in frs]
+        T0 = loop_seq.cam_from_world[idx[0]]
+        cams = np.stack([loop_seq.cam_from_world[i] @ se3_inverse(T0) for i in idx])
+        cams[:, :3, 3] *= 0.6
+        depth = np.stack([loop_seq.depth[i] * 0.6 for i in idx]).astype(np.float32)
+        valid = np.isfinite(depth) & (depth > 0)
+        return WindowPrior(idx, [f.name for f in frs], images, cams, np.stack([loop_seq.K] * len(idx)),
+                           np.where(valid, depth, 0), None, valid, loop_seq.camera, "test")
+
+    res = vggt_bridge(infer, [frames[i] for i in Q.frame_indices], loop_seq.images[Q.frame_indices], Q, 3,
+                      frames[1], loop_seq.images[1], M, 1)
+    assert res.ok, res.message
+    gt = gt_world_from_submap(loop_seq, M, 1.0).inverse() @ gt_world_from_submap(loop_seq, Q, 1.3)
+    _sim3_close(res.matched_from_query, gt, rot_deg=1e-5, rel_s=1e-4, trans=1e-4)

@@ -1,0 +1,168 @@
+"""Non-keyframe tracking: submap choice, interpolation, and photometric SE(3) refinement."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from colmap_vggtgs.camera import backproject_depth
+from colmap_vggtgs.config import TrackingSettings
+from colmap_vggtgs.geometry import Sim3, rotation_angle_deg, se3_exp, se3_inverse
+from colmap_vggtgs.tracking import (
+    interpolate_pose, keyframe_poses_from_submaps, refine_poses, submap_for_frame, track_frames)
+from colmap_vggtgs.types import Frame, Gaussians, SubmapResult
+
+SH_C0 = 0.28209479177387814
+
+
+def colored_submap(images, depth, cam_from_world, camera, idx, stride=2, scale=1.0, index=0,
+                   size_factor=0.7, dtype=torch.float32) -> SubmapResult:
+    """A SubmapResult from ground truth: coloured isotropic Gaussians on the GT surface of
+    frames ``idx``, in camera idx[0]'s frame with lengths times ``scale``."""
+    T0 = cam_from_world[idx[0]]
+    cams = np.stack([cam_from_world[i] @ se3_inverse(T0) for i in idx])
+    cams[:, :3, 3] *= scale
+    params = torch.as_tensor(camera.params())
+    pts, sizes, cols = [], [], []
+    for k, i in enumerate(idx):
+        P = backproject_depth(torch.as_tensor(depth[i]).double(), params, stride).reshape(-1, 3).numpy()
+        z = P[:, 2]
+        ok = np.isfinite(z) & (z > 0)
+        wfc = se3_inverse(cams[k])
+        pts.append((P[ok] * scale) @ wfc[:3, :3].T + wfc[:3, 3])
+        sizes.append(size_factor * stride * z[ok] * scale / camera.fx)
+        cols.append(images[i][::stride, ::stride].reshape(-1, 3)[ok])
+    means = torch.as_tensor(np.concatenate(pts), dtype=dtype)
+    N = len(means)
+    g = Gaussians(means, torch.tensor([[1.0, 0, 0, 0]], dtype=dtype).repeat(N, 1),
+                  torch.log(torch.as_tensor(np.concatenate(sizes), dtype=dtype))[:, None].repeat(1, 3),
+                  torch.full((N,), 4.0, dtype=dtype),
+                  (torch.as_tensor(np.concatenate(cols), dtype=dtype) - 0.5) / SH_C0,
+                  torch.zeros(N, 0, 3, dtype=dtype), observations=torch.ones(N, dtype=dtype))
+    d = np.stack([depth[i] * scale for i in idx]).astype(np.float32)
+    d[~np.isfinite(d)] = 0
+    return SubmapResult(index=index, frame_indices=list(idx), names=[f"{i:06d}.png" for i in idx],
+                        cam_from_world=cams, camera=camera, gaussians=g, exposure=np.zeros((len(idx), 2)),
+                        depth=d, prior_camera=camera)
+
+
+def pose_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
+    """(rotation error in degrees, camera-centre error) of two cam_from_world poses."""
+    dR = float(rotation_angle_deg(T_est[:3, :3] @ T_gt[:3, :3].T))
+    c = -T_est[:3, :3].T @ T_est[:3, 3]
+    cg = -T_gt[:3, :3].T @ T_gt[:3, 3]
+    return dR, float(np.linalg.norm(c - cg))
+
+
+def _submap_stub(frame_indices, index, cams=None):
+    n = len(frame_indices)
+    from colmap_vggtgs.camera import Camera
+
+    cam = Camera(8, 6, 10.0, 10.0, 3.5, 2.5)
+    g = Gaussians(torch.zeros(1, 3), torch.tensor([[1.0, 0, 0, 0]]), torch.zeros(1, 3), torch.zeros(1),
+                  torch.zeros(1, 3), torch.zeros(1, 0, 3))
+    return SubmapResult(index, list(frame_indices), [str(i) for i in frame_indices],
+                        cams if cams is not None else np.stack([np.eye(4)] * n), cam, g,
+                        np.zeros((n, 2)), np.zeros((n, 6, 8), np.float32), cam)
+
+
+def test_submap_choice_and_keyframe_poses():
+    s0 = _submap_stub([0, 3, 6], 0)
+    s1 = _submap_stub([6, 9, 12], 1)
+    assert [submap_for_frame(i, [s0, s1]) for i in (0, 2, 5, 6, 7, 20)] == [0, 0, 0, 1, 1, 1]
+    G = [Sim3(), Sim3(2.0, np.eye(3), np.array([1.0, 0, 0]))]
+    kf = keyframe_poses_from_submaps([s0, s1], G)
+    # the overlap keyframe 6 takes the later submap's pose (its identity, moved by G_1)
+    assert np.allclose(kf[6], G[1].transform_cam_from_world(np.eye(4)))
+    assert set(kf) == {0, 3, 6, 9, 12}
+
+
+def test_interpolate_pose_slerp_and_centres():
+    from scipy.spatial.transform import Rotation
+
+    Ta = np.eye(4)
+    Rb = Rotation.from_euler("y", 40, degrees=True).as_matrix()
+    Tb = np.eye(4)
+    Tb[:3, :3] = Rb
+    Tb[:3, 3] = -Rb @ np.array([1.0, 0.0, 0.0])  # centre at x = 1
+    T = interpolate_pose(Ta, Tb, 0.25)
+    assert rotation_angle_deg(T[:3, :3]) == pytest.approx(10.0, abs=1e-9)
+    assert np.allclose(-T[:3, :3].T @ T[:3, 3], [0.25, 0, 0], atol=1e-12)
+    assert np.allclose(interpolate_pose(Ta, Tb, 0.0), Ta) and np.allclose(interpolate_pose(Ta, Tb, 1.0), Tb)
+
+
+def test_track_frames_without_refinement_interpolates_in_world():
+    """With tracking disabled every non-keyframe gets the interpolated pose, keyframes their
+    BA poses, all mapped through world_from_submap."""
+    from scipy.spatial.transform import Rotation
+
+    cams = []
+    for k in range(3):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_euler("z", 10 * k, degrees=True).as_matrix()
+        T[:3, 3] = [0.1 * k, 0, 0]
+        cams.append(T)
+    s0 = _submap_stub([0, 4, 8], 0, np.stack(cams))
+    G = [Sim3(1.5, Rotation.from_euler("x", 30, degrees=True).as_matrix(), np.array([0.0, 1.0, 2.0]))]
+    frames = [Frame(i, f"{i}.png", None, float(i)) for i in range(10)]
+    out = track_frames(frames, lambda f: None, None, [s0], G, TrackingSettings(enabled=False))
+    assert out.shape == (10, 4, 4)
+    for i, k in ((0, 0), (4, 1), (8, 2)):
+        assert np.allclose(out[i], G[0].transform_cam_from_world(cams[k]))
+    mid = G[0].transform_cam_from_world(interpolate_pose(cams[0], cams[1], 0.5))
+    assert np.allclose(out[2], mid)
+    assert np.allclose(out[9], out[8])  # after the last keyframe: hold its pose
+
+
+def _tracking_scenario(device):
+    """A GT-built submap of keyframes 0, 4, 8, 12 and target images rendered from it at the GT
+    poses of all 13 frames. (The synthetic images themselves are not used as targets: opaque
+    isotropic Gaussians on the GT surface render about a pixel off the ray-traced images, since
+    the nearer neighbour wins each pixel on slanted faces, which moves the photometric optimum;
+    a BA-refined map has no such bias.)"""
+    from colmap_vggtgs.render import render
+    from colmap_vggtgs.synthetic import make_sequence
+
+    seq = make_sequence(13, trajectory="orbit", supersample=2)
+    sm = colored_submap(seq.images, seq.depth, seq.cam_from_world, seq.camera, [0, 4, 8, 12])
+    T_sub = np.stack([seq.cam_from_world[i] @ se3_inverse(seq.cam_from_world[0]) for i in range(13)])
+    g = sm.gaussians.to(device)
+    with torch.no_grad():
+        targets = render(g, torch.as_tensor(T_sub, dtype=torch.float32, device=device),
+                         torch.as_tensor(seq.camera.params(), dtype=torch.float32, device=device),
+                         seq.camera.width, seq.camera.height).rgb.cpu().numpy()
+    return seq, sm, targets, T_sub
+
+
+@pytest.mark.gpu
+@pytest.mark.slow
+def test_refine_recovers_perturbed_poses_gpu():
+    device = torch.device("cuda")
+    seq, sm, targets, T_sub = _tracking_scenario(device)
+    test = [1, 2, 3, 5, 6, 7, 9, 10, 11]
+    T_gt = T_sub[test]
+    rng = np.random.default_rng(0)
+    xi = np.concatenate([rng.normal(size=(len(test), 3)) * 0.02, rng.normal(size=(len(test), 3)) * 0.02], 1)
+    T_init = se3_exp(torch.as_tensor(xi)) @ torch.as_tensor(T_gt)  # ~2 cm, ~2 deg
+    T, _, l0, l1 = refine_poses(sm.gaussians.to(device), seq.camera, torch.as_tensor(targets[test]),
+                                T_init, TrackingSettings())
+    for k in range(len(test)):
+        r0, t0 = pose_errors(T_init[k].numpy(), T_gt[k])
+        r1, t1 = pose_errors(T[k].cpu().numpy(), T_gt[k])
+        assert r0 > 0.5 or t0 > 0.01  # the perturbation is real
+        assert r1 < 0.5 and t1 < 0.01, (k, r1, t1)
+    assert (l1 < l0).all()
+
+
+@pytest.mark.gpu
+@pytest.mark.slow
+def test_track_frames_end_to_end_gpu():
+    device = torch.device("cuda")
+    seq, sm, targets, T_sub = _tracking_scenario(device)
+    G = [Sim3(1.3, np.eye(3), np.array([0.2, 0.0, 0.1]))]
+    out = track_frames(seq.frames(), lambda f: targets[f.index], None, [sm], G, TrackingSettings(), device)
+    world_gt = G[0].transform_cam_from_world(T_sub)
+    for i in range(13):
+        r, t = pose_errors(out[i], world_gt[i])
+        assert r < 0.5 and t < 0.01 * 1.3, (i, r, t)
