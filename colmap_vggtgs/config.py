@@ -95,8 +95,7 @@ class BASettings:
     optimize_distortion: bool = True  # refine k1, k2, k3, p1, p2
     optimize_exposure: bool = True  # per-frame affine exposure
     exposure_stabilized: bool = False  # fix a_1 = b_1 = 0 (brightness reference)
-    exposure_on_render: bool = False  # compare exp(a) I_hat + b with I instead of I_hat with exp(a) I + b (paper)
-    lr_means: float = 1.6e-4  # times the scene extent
+    lr_means: float = 1.6e-4  # times the scene scale (median prior depth of the window)
     lr_quats: float = 1e-3
     lr_scales: float = 5e-3
     lr_opacities: float = 5e-2

@@ -50,7 +50,7 @@ def align_sequence(submaps: list[SubmapResult], source, settings: Settings, devi
             entry.update(kind="break")
         else:
             try:
-                g: GNAResult = align_consecutive(ref, src, settings.gna, device=device)
+                g: GNAResult = align_consecutive(ref, src, settings.gna)
                 rel = g.ref_from_src
                 entry.update(kind="gna" if settings.gna.enabled else "camera_tied", **g.to_dict())
             except AlignmentError as e:

@@ -14,13 +14,12 @@ from colmap_vggtgs.frontend.synthetic import GroundTruthFrontend, PriorPerturbat
 from colmap_vggtgs.pipeline import reconstruct
 from colmap_vggtgs.synthetic import make_sequence
 
-SEQUENCE = dict(num_frames=36, width=96, height=72, trajectory="orbit", seed=3)
+SEQUENCE = dict(num_frames=24, width=96, height=72, trajectory="orbit", seed=3)
 PERTURB = PriorPerturbation(focal_scale=1.05, pp_offset_frac=0.02, rot_noise_deg=1.0, trans_noise=0.01,
                             depth_scale_err=0.03, depth_noise=0.02, seed=1)
 OVERRIDES = {
     "device": "cpu", "seed": 0,
-    "windows": {"size": 4},
-    "keyframes": {"tau_disp": 40.0},
+    "windows": {"size": 3},
     "ba": {"iterations": 30, "init_stride": 4, "densify_from": 10, "densify_until": 20, "densify_every": 10},
     "tracking": {"iterations": 10, "batch_size": 8},
     "loops": {"enabled": False},

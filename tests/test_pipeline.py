@@ -97,7 +97,7 @@ def test_accuracy_against_ground_truth(full_run, sequence_folder):
     p = runner.PERTURB
     prior = Camera(96, 72, gt.fx * p.focal_scale, gt.fy * p.focal_scale, gt.cx + p.pp_offset_frac * 96,
                    gt.cy + p.pp_offset_frac * 72)
-    prior_err = calibration_errors(gt, prior).proj_mean_px
+    prior_err = calibration_errors(gt, prior).proj_err_px
     assert m["calib_proj_err_px"] < 0.6 * prior_err, (m["calib_proj_err_px"], prior_err)
 
 

@@ -1,0 +1,409 @@
+"""Submap joint bundle adjustment with camera self-calibration (paper: "Joint Bundle Adjustment").
+
+One window prior in, one :class:`~colmap_vggtgs.types.SubmapResult` out:
+
+1. Gaussians from the prior depth (:func:`.init.init_gaussians_from_prior`);
+2. AdamW over the Gaussians (weight decay on them only), the poses (left-multiplicative
+   SE(3) increments, first pose fixed), per-frame affine exposure ``I' = exp(a) I + b`` applied
+   to the observed image, and the shared camera (log focal, additive principal point,
+   bounded ``k_j = s_k tanh(rho)``, ``p_j = s_p tanh(rho)``), each with its own learning rate;
+3. objective ``L_rgb + lambda_depth L_depth + lambda_iso L_iso`` (:mod:`.losses`);
+4. periodic clone / split / prune (:mod:`.densify`);
+5. after the last iteration: the expected depth of every frame and, per Gaussian, the number
+   of frames that see it.
+
+Numerical guard: each iteration whose loss is finite first stores a copy of all parameters
+and their optimizer moments. A non-finite loss restores the copy of the previous iteration
+(undoing the step that led there), a non-finite gradient skips the step; both multiply every
+learning rate by ``nan_lr_factor`` and are logged. After ``max_nan_reverts`` such events the
+BA stops at the last good state with status "degenerate".
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+
+from ..config import BASettings
+from ..errors import OptimizationError
+from ..types import Gaussians, SubmapResult, WindowPrior
+from .densify import GAUSSIAN_FIELDS, GradientStats, densify_and_prune
+from .init import init_gaussians_from_prior
+from .losses import (apply_exposure, depth_loss, iso_loss, normalized_confidence, rgb_loss,
+                     valid_image_mask)
+
+logger = logging.getLogger(__name__)
+
+COVERED_ALPHA = 0.5  # SubmapResult.depth is 0 where the final rendered alpha is below this
+FINAL_RENDER_BATCH = 8  # views per render call when producing the final depth / observations
+
+
+@dataclass
+class LossTerms:
+    total: float
+    rgb: float
+    depth: float
+    iso: float
+
+
+@dataclass
+class _Snapshot:
+    tensors: dict[str, torch.Tensor]  # group name -> parameter data
+    moments: dict[str, dict[str, torch.Tensor]]  # group name -> optimizer state tensors
+
+
+class SubmapBA:
+    """The optimisation state of one submap; :func:`run_submap_ba` drives it.
+
+    Exposed for tests and tools: :meth:`step` runs one iteration, :meth:`result` packs the
+    current state into a :class:`SubmapResult`.
+    """
+
+    def __init__(self, prior: WindowPrior, settings: BASettings, device: torch.device | str,
+                 index: int = 0) -> None:
+        from ..render.parameterization import CalibrationParameters, PoseParameters
+
+        settings.validate()
+        self.settings = settings
+        self.prior = prior
+        self.index = index
+        self.device = torch.device(device)
+        S, H, W = _check_prior(prior)
+        self.S, self.H, self.W = S, H, W
+        dev = self.device
+
+        t0 = time.perf_counter()
+        self.images = torch.as_tensor(prior.images, dtype=torch.float32, device=dev)  # [S, H, W, 3]
+        valid = torch.as_tensor(prior.valid, dtype=torch.bool, device=dev)
+        depth = torch.as_tensor(prior.depth, dtype=torch.float32, device=dev)
+        self.prior_depth = torch.where(valid & torch.isfinite(depth), depth, torch.zeros_like(depth))
+        conf = None if prior.confidence is None else torch.as_tensor(prior.confidence, dtype=torch.float32,
+                                                                       device=dev)
+        self.conf_tilde = normalized_confidence(conf, self.prior_depth, settings.c_max, settings.eps)
+        self.image_mask = valid_image_mask(self.images, settings.black_threshold)  # V^I, [S, H, W]
+
+        g = init_gaussians_from_prior(prior, prior.camera, settings.init_stride, dev)
+        if settings.sh_degree > 0:
+            K = (settings.sh_degree + 1) ** 2 - 1
+            g.sh_rest = torch.zeros(len(g), K, 3, dtype=torch.float32, device=dev)
+        self.num_init = len(g)
+        d = self.prior_depth[self.prior_depth > 0]
+        # Scene scale: median prior depth (window units); scales the mean learning rate and
+        # the clone/split/prune size thresholds, as the camera extent does in 3DGS.
+        self.scene_scale = float(d.median()) if d.numel() else 1.0
+
+        self.params: dict[str, torch.nn.Parameter] = {
+            f: torch.nn.Parameter(getattr(g, f).detach().clone().contiguous()) for f in GAUSSIAN_FIELDS}
+        self.calib = CalibrationParameters(prior.camera, s_k=settings.s_k, s_p=settings.s_p,
+                                           optimize_intrinsics=settings.optimize_calibration,
+                                           optimize_distortion=settings.optimize_distortion,
+                                           device=dev)
+        T0 = torch.as_tensor(np.asarray(prior.cam_from_world, dtype=np.float64), device=dev)
+        self.poses = PoseParameters(T0, fixed=(0,))
+        # exposure: frame 0 is fixed at (0, 0) in the stabilised variant
+        n_exp = S - 1 if settings.exposure_stabilized else S
+        self.exp_a = torch.nn.Parameter(torch.zeros(n_exp, device=dev), requires_grad=settings.optimize_exposure)
+        self.exp_b = torch.nn.Parameter(torch.zeros(n_exp, device=dev), requires_grad=settings.optimize_exposure)
+
+        s = settings
+        wd = s.weight_decay
+        lrs = {"means": s.lr_means * self.scene_scale, "quats": s.lr_quats, "log_scales": s.lr_scales,
+               "opacity_logits": s.lr_opacities, "sh_dc": s.lr_colors, "sh_rest": s.lr_colors / 20.0}
+        # every Gaussian tensor has a group (even an empty sh_rest) so densification and the
+        # guard keep them all the same length
+        groups = [{"params": [self.params[f]], "lr": lrs[f], "weight_decay": wd, "name": "gs." + f}
+                  for f in GAUSSIAN_FIELDS]
+        if S > 1:
+            groups.append({"params": [self.poses.xi], "lr": s.lr_pose, "weight_decay": 0.0, "name": "pose"})
+        for grp in self.calib.param_groups(s.lr_focal, s.lr_pp, s.lr_dist):
+            groups.append({**grp, "weight_decay": 0.0, "name": "calib." + grp.get("name", "?")})
+        if s.optimize_exposure and n_exp > 0:
+            groups.append({"params": [self.exp_a], "lr": s.lr_exposure, "weight_decay": 0.0, "name": "exp_a"})
+            groups.append({"params": [self.exp_b], "lr": s.lr_exposure, "weight_decay": 0.0, "name": "exp_b"})
+        self.optimizer = torch.optim.AdamW(groups, eps=1e-15)
+        self.stats = GradientStats(self.num_init, dev)
+        self.rng = np.random.default_rng((s.seed, index))
+        self.split_generator = torch.Generator(device=dev).manual_seed(int(s.seed) * 1000003 + index)
+        self.tile_size = s.render_tile_size or (16 if self.device.type == "cuda" else 8)
+        self.iteration = 0
+        self.loss_history: list[float] = []
+        self.term_history: list[LossTerms] = []
+        self.nan_reverts = 0
+        self._snapshot: Optional[_Snapshot] = None
+        self.init_time = time.perf_counter() - t0
+
+    # -- current state --------------------------------------------------------
+    def gaussians(self) -> Gaussians:
+        p = self.params
+        return Gaussians(p["means"], p["quats"], p["log_scales"], p["opacity_logits"], p["sh_dc"], p["sh_rest"])
+
+    def exposure(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(a, b), each [S]."""
+        if self.settings.exposure_stabilized:
+            z = torch.zeros(1, device=self.device)
+            return torch.cat([z, self.exp_a]), torch.cat([z, self.exp_b])
+        return self.exp_a, self.exp_b
+
+    def camera(self):
+        """The current calibration as a Camera; frozen groups keep the prior's exact values
+        (no float32 round trip)."""
+        c = self.calib.to_camera(self.W, self.H)
+        p = self.prior.camera
+        if not self.settings.optimize_calibration:
+            c = c.replace(fx=p.fx, fy=p.fy, cx=p.cx, cy=p.cy)
+        if not self.settings.optimize_distortion:
+            c = c.replace(k1=p.k1, k2=p.k2, k3=p.k3, p1=p.p1, p2=p.p2)
+        return c
+
+    def cam_from_world(self) -> torch.Tensor:
+        """[S, 4, 4] float64 current poses (submap frame)."""
+        return self.poses()
+
+    def _groups(self):
+        return [(grp["name"], grp["params"][0], grp) for grp in self.optimizer.param_groups]
+
+    # -- one iteration --------------------------------------------------------
+    def _select_views(self) -> torch.Tensor:
+        k = self.settings.views_per_iter
+        if k <= 0 or k >= self.S:
+            return torch.arange(self.S, device=self.device)
+        return torch.as_tensor(np.sort(self.rng.choice(self.S, size=k, replace=False)), device=self.device)
+
+    def compute_loss(self, views: torch.Tensor):
+        """Render ``views`` and evaluate the objective. Returns (loss, terms, render output)."""
+        from ..render import render
+
+        s = self.settings
+        T = self.poses()[views].to(torch.float32)
+        calib = self.calib()
+        out = render(self.gaussians(), T, calib, self.W, self.H, sh_degree=s.sh_degree,
+                     backend=s.render_backend, tile_size=self.tile_size)
+        a, b = self.exposure()
+        observed = apply_exposure(self.images[views], a[views], b[views])  # paper: I' = exp(a) I + b
+        l_rgb = rgb_loss(out.rgb, observed, self.image_mask[views], s.lambda_dssim)
+        l_depth = depth_loss(out.depth, out.alpha, self.prior_depth[views], self.conf_tilde[views],
+                             s.tau_depth, s.eps).loss
+        l_iso = iso_loss(self.params["log_scales"])
+        loss = l_rgb + s.lambda_depth * l_depth + s.lambda_iso * l_iso
+        terms = LossTerms(float(loss.detach()), float(l_rgb.detach()), float(l_depth.detach()),
+                          float(l_iso.detach()))
+        return loss, terms, out
+
+    def step(self) -> LossTerms:
+        """One optimisation iteration (render, loss, guard, AdamW step, densification)."""
+        s = self.settings
+        self.iteration += 1
+        it = self.iteration
+        views = self._select_views()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss, terms, out = self.compute_loss(views)
+        if not math.isfinite(terms.total) or not self._params_finite():
+            # the previous step led here: restore the state from before it
+            what = f"loss {terms.total}" if not math.isfinite(terms.total) else "parameters"
+            self._revert(f"non-finite {what} at iteration {it}")
+            self._record(terms)
+            return terms
+        self._take_snapshot()
+        loss.backward()
+        bad = [name for name, p, _ in self._groups() if p.grad is not None and not torch.isfinite(p.grad).all()]
+        if bad:
+            self.optimizer.zero_grad(set_to_none=True)
+            self._lower_lr(f"non-finite gradient of {', '.join(bad)} at iteration {it}; step skipped")
+            self._record(terms)
+            return terms
+        if out.means2d.grad is not None and it <= s.densify_until:
+            self.stats.accumulate(out.means2d.grad, out.radii, self.W, self.H)
+        self.optimizer.step()
+        if not self._params_finite():
+            self._revert(f"non-finite parameters after the step of iteration {it}")
+            self._record(terms)
+            return terms
+        if s.densify_every > 0 and s.densify_from <= it <= s.densify_until and it % s.densify_every == 0:
+            rep = densify_and_prune(self.params, self.optimizer, self.stats, self.scene_scale,
+                                    s.densify_grad_threshold, s.densify_percent_dense, s.prune_opacity,
+                                    s.prune_scale, s.max_gaussians, self.split_generator)
+            logger.debug("submap %d it %d: cloned %d, split %d, pruned %d -> %d Gaussians", self.index, it,
+                         rep.cloned, rep.split, rep.pruned, rep.total)
+            if rep.total == 0:
+                raise OptimizationError(f"submap {self.index}: every Gaussian was pruned at iteration {it} "
+                                        "(check the prior depth and the prune_opacity setting)")
+        self._record(terms)
+        return terms
+
+    def _record(self, terms: LossTerms) -> None:
+        self.loss_history.append(terms.total)
+        self.term_history.append(terms)
+
+    # -- numerical guard ------------------------------------------------------
+    def _params_finite(self) -> bool:
+        flags = [torch.isfinite(p).all() for _, p, _ in self._groups() if p.numel() > 0]
+        return bool(torch.stack(flags).all()) if flags else True
+
+    def _take_snapshot(self) -> None:
+        tensors, moments = {}, {}
+        for name, p, _ in self._groups():
+            tensors[name] = p.detach().clone()
+            st = self.optimizer.state.get(p, {})
+            moments[name] = {k: (v.clone() if torch.is_tensor(v) else v) for k, v in st.items()}
+        self._snapshot = _Snapshot(tensors, moments)
+
+    def _revert(self, why: str) -> None:
+        snap = self._snapshot
+        if snap is None:
+            raise OptimizationError(f"submap {self.index}: {why} before any finite iteration "
+                                    "(the prior or the initial Gaussians are invalid)")
+        with torch.no_grad():
+            for name, p, grp in self._groups():
+                data = snap.tensors[name]
+                if data.shape == p.shape:
+                    p.data.copy_(data)
+                    st = self.optimizer.state.get(p)
+                    if st is not None:
+                        st.clear()
+                        st.update({k: (v.clone() if torch.is_tensor(v) else v) for k, v in snap.moments[name].items()})
+                else:  # densification changed the shapes since the snapshot: swap the tensor
+                    new = torch.nn.Parameter(data.clone(), requires_grad=p.requires_grad)
+                    self.optimizer.state.pop(p, None)
+                    if snap.moments[name]:
+                        self.optimizer.state[new] = {k: (v.clone() if torch.is_tensor(v) else v)
+                                                     for k, v in snap.moments[name].items()}
+                    grp["params"][0] = new
+                    if name.startswith("gs."):
+                        self.params[name[3:]] = new
+        n = self.params["means"].shape[0]
+        if self.stats.grad_sum.shape[0] != n:
+            self.stats.reset(n)
+        self.optimizer.zero_grad(set_to_none=True)
+        self._lower_lr(why + "; reverted to the previous iteration")
+
+    def _lower_lr(self, why: str) -> None:
+        self.nan_reverts += 1
+        f = self.settings.nan_lr_factor
+        for grp in self.optimizer.param_groups:
+            grp["lr"] *= f
+        logger.warning("submap %d: %s; learning rates x%.3g (event %d of at most %d)", self.index, why, f,
+                       self.nan_reverts, self.settings.max_nan_reverts)
+
+    # -- outputs ----------------------------------------------------------------
+    @torch.no_grad()
+    def render_final(self) -> tuple[np.ndarray, torch.Tensor]:
+        """Expected depth [S, H, W] (0 where alpha < COVERED_ALPHA) and per-Gaussian
+        observation counts [N] (frames with radii > 0)."""
+        from ..render import render
+
+        T = self.poses().to(torch.float32)
+        calib = self.calib()
+        g = self.gaussians()
+        depth = np.zeros((self.S, self.H, self.W), np.float32)
+        obs = torch.zeros(len(g), dtype=torch.int32, device=self.device)
+        for i0 in range(0, self.S, FINAL_RENDER_BATCH):
+            sl = slice(i0, min(self.S, i0 + FINAL_RENDER_BATCH))
+            out = render(g, T[sl], calib, self.W, self.H, sh_degree=self.settings.sh_degree,
+                         backend=self.settings.render_backend, tile_size=self.tile_size)
+            d = torch.where(out.alpha >= COVERED_ALPHA, out.depth, torch.zeros_like(out.depth))
+            depth[sl] = d.cpu().numpy()
+            obs += (out.radii > 0).all(-1).sum(0).to(torch.int32)
+        return depth, obs
+
+    def result(self, timings: dict[str, float] | None = None, status: str = "ok", message: str = "") -> SubmapResult:
+        depth, obs = self.render_final()
+        g = self.gaussians().detach().to("cpu")
+        g.observations = obs.cpu()
+        a, b = self.exposure()
+        return SubmapResult(
+            index=self.index,
+            frame_indices=list(self.prior.frame_indices),
+            names=list(self.prior.names),
+            cam_from_world=self.cam_from_world().detach().cpu().numpy().astype(np.float64),
+            camera=self.camera(),
+            gaussians=g,
+            exposure=torch.stack([a, b], -1).detach().cpu().numpy().astype(np.float64),
+            depth=depth,
+            prior_camera=self.prior.camera,
+            loss_history=list(self.loss_history),
+            timings=dict(timings or {}),
+            status=status,
+            message=message,
+        )
+
+
+def _check_prior(prior: WindowPrior) -> tuple[int, int, int]:
+    imgs = np.asarray(prior.images)
+    if imgs.ndim != 4 or imgs.shape[-1] != 3:
+        raise OptimizationError(f"prior images must be [S, H, W, 3], got {imgs.shape}")
+    S, H, W = imgs.shape[:3]
+    checks = [("depth", np.shape(prior.depth), (S, H, W)), ("valid", np.shape(prior.valid), (S, H, W)),
+              ("cam_from_world", np.shape(prior.cam_from_world), (S, 4, 4))]
+    if prior.confidence is not None:
+        checks.append(("confidence", np.shape(prior.confidence), (S, H, W)))
+    for name, got, want in checks:
+        if tuple(got) != want:
+            raise OptimizationError(f"prior {name} has shape {tuple(got)}, expected {want}")
+    if (prior.camera.width, prior.camera.height) != (W, H):
+        raise OptimizationError(f"prior camera is {prior.camera.width}x{prior.camera.height}, images are {W}x{H}")
+    if len(prior.names) != S or len(prior.frame_indices) != S:
+        raise OptimizationError(f"prior lists {len(prior.names)} names and {len(prior.frame_indices)} indices "
+                                f"for {S} frames")
+    return S, H, W
+
+
+def run_submap_ba(prior: WindowPrior, settings: BASettings, device: torch.device | str, index: int = 0,
+                  progress: Optional[Callable[[int], object]] = None) -> SubmapResult:
+    """Jointly optimise one submap's Gaussians, poses, exposure and shared calibration.
+
+    Args:
+        prior: the window prior (S frames at H x W; poses window-local, first frame identity).
+        settings: BA settings (iterations, loss weights, learning rates, switches).
+        device: where the optimisation runs (CPU: PyTorch rasterizer; CUDA: gsplat).
+        index: the submap number (seeds view sampling; stored in the result).
+        progress: called with 1 after every iteration (e.g. ``tqdm.update``).
+
+    Returns:
+        :class:`SubmapResult` in the submap frame: refined ``cam_from_world`` [S, 4, 4] (frame 0
+        unchanged), refined camera, Gaussians (CPU tensors, with per-Gaussian ``observations``),
+        exposure [S, 2] (a, b), rendered depth [S, H, W] (0 = alpha < 0.5), the loss of every
+        iteration, and ``timings`` (seconds: ``init``, ``optimize``, ``finalize``; ``iterations``,
+        ``iterations_per_s``, ``num_gaussians_init``, ``num_gaussians``, ``nan_reverts``).
+
+    Raises:
+        OptimizationError: the prior is malformed, or no iteration produced a finite loss.
+    """
+    ba = SubmapBA(prior, settings, device, index)
+    status, message = "ok", ""
+    t0 = time.perf_counter()
+    for _ in range(settings.iterations):
+        terms = ba.step()
+        if progress is not None:
+            progress(1)
+        if ba.iteration % 50 == 0 or ba.iteration == 1:
+            logger.debug("submap %d it %d: loss %.5f (rgb %.5f, depth %.5f, iso %.5f), %d Gaussians", index,
+                         ba.iteration, terms.total, terms.rgb, terms.depth, terms.iso, len(ba.gaussians()))
+        if ba.nan_reverts >= settings.max_nan_reverts:
+            status = "degenerate"
+            message = (f"stopped after {ba.iteration} iterations: {ba.nan_reverts} non-finite losses or "
+                       "gradients (see the log)")
+            logger.warning("submap %d: %s", index, message)
+            if ba._snapshot is not None and not math.isfinite(terms.total):
+                ba._revert("final revert to the last good state")
+            break
+    if ba.device.type == "cuda":
+        torch.cuda.synchronize(ba.device)
+    t_opt = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    timings = {"init": ba.init_time, "optimize": t_opt, "iterations": float(ba.iteration),
+               "iterations_per_s": ba.iteration / t_opt if t_opt > 0 else 0.0,
+               "num_gaussians_init": float(ba.num_init), "num_gaussians": float(len(ba.gaussians())),
+               "nan_reverts": float(ba.nan_reverts)}
+    res = ba.result(timings, status, message)
+    res.timings["finalize"] = time.perf_counter() - t1
+    logger.info("submap %d: %d iterations in %.1f s (%.2f it/s), %d -> %d Gaussians, loss %.4f -> %.4f", index,
+                ba.iteration, t_opt, timings["iterations_per_s"], ba.num_init, len(ba.gaussians()),
+                ba.loss_history[0] if ba.loss_history else float("nan"),
+                ba.loss_history[-1] if ba.loss_history else float("nan"))
+    return res
