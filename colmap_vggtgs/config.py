@@ -88,6 +88,7 @@ class BASettings:
     eps: float = 1e-6  # numerical stabiliser of the depth term
     black_threshold: float = 0.02  # pixels darker than this in every channel are border, not image
     init_stride: int = 8  # pixel stride of the Gaussian initialisation from depth
+    init_scale_factor: float = 0.1  # initial Gaussian scale / nearest-neighbour distance (paper: 0.1)
     views_per_iter: int = 0  # frames rendered per iteration (0: all frames of the window)
     s_k: float = 2.0  # range of k1, k2, k3 (k = s_k tanh(rho))
     s_p: float = 0.05  # range of p1, p2
@@ -106,6 +107,7 @@ class BASettings:
     lr_dist: float = 2e-3  # on rho
     lr_exposure: float = 1e-2
     weight_decay: float = 0.01  # AdamW weight decay (Gaussians only)
+    anchor_gaussians: bool = True  # Gaussians follow their host frame's pose and the intrinsics (see ba.py)
     densify_from: int = 100  # first densification iteration
     densify_until: int = 450  # last densification iteration
     densify_every: int = 100
@@ -125,6 +127,7 @@ class BASettings:
         _check(self.iterations >= 0, "ba.iterations must be >= 0")
         _check(0.0 <= self.lambda_dssim <= 1.0, "ba.lambda_dssim must be in [0, 1]")
         _check(self.init_stride >= 1, "ba.init_stride must be >= 1")
+        _check(self.init_scale_factor > 0, "ba.init_scale_factor must be > 0")
         _check(self.s_k > 0 and self.s_p > 0, "ba.s_k and ba.s_p must be > 0")
         _check(self.sh_degree in (0, 1, 2, 3), "ba.sh_degree must be 0..3")
         _check(self.render_backend in ("auto", "gsplat", "torch"), "ba.render_backend must be auto, gsplat or torch")

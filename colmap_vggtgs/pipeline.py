@@ -261,7 +261,8 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
                  window[0], window[-1])
         try:
             with timer.stage("frontend"):
-                prior = frontend.infer(wframes, images)
+                prior = _retry_on_oom(lambda: frontend.infer(wframes, images), _shrink_frontend(frontend),
+                                      f"window {wi}: frontend")
         except FrontendError as e:
             log.warning("window %d: frontend failed (%s); its frames become non-keyframes", wi, e)
             events.append({"window": wi, "kind": "frontend_failure", "message": str(e)})
@@ -269,7 +270,10 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
         with timer.stage("ba"):
             with _progress(progress, settings.ba.iterations, f"BA {wi + 1}/{len(windows)}") as bar:
                 try:
-                    res = run_submap_ba(prior, settings.ba, device, index=wi, progress=bar.update)
+                    ba_settings = [settings.ba]
+                    res = _retry_on_oom(
+                        lambda: run_submap_ba(prior, ba_settings[0], device, index=wi, progress=bar.update),
+                        _shrink_ba(ba_settings), f"window {wi}: bundle adjustment")
                 except OptimizationError as e:
                     log.warning("window %d: bundle adjustment failed (%s); skipped", wi, e)
                     events.append({"window": wi, "kind": "ba_failure", "message": str(e)})
@@ -281,6 +285,60 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
         submaps.append(res)
         runfolder.update_state(out_dir, submaps_done=len(submaps), last_window=wi)
     return submaps, events, (frontend.name if frontend is not None else None)
+
+
+def _is_oom(e: BaseException) -> bool:
+    import torch
+
+    return isinstance(e, torch.cuda.OutOfMemoryError) or "out of memory" in str(e).lower()
+
+
+def _retry_on_oom(fn: Callable, shrink: Callable[[], bool], what: str, attempts: int = 3):
+    """Run ``fn``; on GPU out-of-memory free the cache, call ``shrink()`` (False: nothing
+    left to shrink) and try again, logging each retry."""
+    import torch
+
+    for attempt in range(attempts + 1):
+        try:
+            return fn()
+        except (RuntimeError, MemoryError) as e:
+            if not _is_oom(e) or attempt == attempts:
+                raise
+            if torch.cuda.is_available():
+                torch.cuda.empty_cache()
+            if not shrink():
+                raise
+            log.warning("%s ran out of GPU memory; retrying with smaller chunks (attempt %d)", what, attempt + 2)
+
+
+def _shrink_frontend(frontend) -> Callable[[], bool]:
+    def shrink() -> bool:
+        st = getattr(frontend, "settings", None)
+        if st is None or not hasattr(st, "vggt_chunk") or st.vggt_chunk <= 1:
+            return False
+        from dataclasses import replace
+
+        frontend.settings = replace(st, vggt_chunk=max(1, st.vggt_chunk // 2))
+        return True
+
+    return shrink
+
+
+def _shrink_ba(holder: list) -> Callable[[], bool]:
+    """Halve the views rendered per iteration, then the Gaussian budget."""
+    from dataclasses import replace
+
+    def shrink() -> bool:
+        st = holder[0]
+        if st.views_per_iter == 0 or st.views_per_iter > 2:
+            holder[0] = replace(st, views_per_iter=max(2, (st.views_per_iter or 8) // 2))
+        elif st.max_gaussians > 50_000:
+            holder[0] = replace(st, max_gaussians=st.max_gaussians // 2)
+        else:
+            return False
+        return True
+
+    return shrink
 
 
 def _align_submaps(submaps: list[SubmapResult], source, settings: Settings, device, frontend_name: str):

@@ -278,7 +278,7 @@ def run_colmap_sfm(image_dir: str | os.PathLike, image_names: list[str], work_di
     db = work / "database.db"
     timings = {}
     old = pycolmap.logging.minloglevel
-    if not log.isEnabledFor(logging.DEBUG):
+    if not os.environ.get("COLMAP_VGGTGS_COLMAP_LOG"):
         pycolmap.logging.minloglevel = 2
     try:
         t0 = time.perf_counter()

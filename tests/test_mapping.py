@@ -309,9 +309,13 @@ def test_nan_parameter_is_reverted():
 # 3 % of the image size, zero distortion while the truth has k1 = -0.25, k2 = 0.08, p1 = 0.001;
 # 2 deg / 2 cm pose noise; depth with a 5 % scale error and 2 % per-pixel noise.
 SYN_W, SYN_H, SYN_FRAMES = 64, 48, 6
-# CPU-sized BA: fewer iterations than the paper's 550, so the calibration learning rates are
-# raised; no densification (too few iterations for its statistics).
-SYN_SETTINGS = dict(iterations=80, init_stride=4, densify_every=0, lr_focal=5e-3, lr_pp=0.3, lr_dist=5e-3)
+# CPU-sized BA: fewer iterations than the paper's 550, so the focal and distortion learning rates
+# are raised; no densification (too few iterations for its statistics). At 64x48 with stride 4
+# the paper's initial scale (0.1 x the nearest-neighbour distance) leaves ~60 % of every image
+# uncovered, and the photometric loss then rewards a larger focal length (bigger footprints);
+# 0.3 covers the images from the start.
+SYN_SETTINGS = dict(iterations=40, init_stride=4, densify_every=0, lr_focal=5e-3, lr_pp=0.1, lr_dist=5e-3,
+                    init_scale_factor=0.3)
 
 
 @pytest.fixture(scope="module")
@@ -340,12 +344,6 @@ def _proj_err(camera: Camera, seq) -> float:
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not os.environ.get("COLMAP_VGGTGS_LONG_TESTS"),
-                    reason="~80 BA iterations (1-2 min on 2 cores) for a known gap; set COLMAP_VGGTGS_LONG_TESTS=1")
-@pytest.mark.xfail(reason="known gap (issue 4): from Gaussians initialised through the +8 % focal prior, "
-                          "80 CPU iterations at 64x48 do not recover the calibration (focal drifts up, "
-                          "projection error 3.96 -> ~3.4-3.7 px, ATE not reduced); see the mapping report",
-                   strict=False)
 def test_ba_recovers_calibration_and_poses(synthetic_window):
     from colmap_vggtgs.mapping import run_submap_ba
 
@@ -358,7 +356,6 @@ def test_ba_recovers_calibration_and_poses(synthetic_window):
     print(f"projection error {e0:.2f} -> {e1:.2f} px, ATE {a0 * 100:.2f} -> {a1 * 100:.2f} cm, "
           f"{res.timings['iterations_per_s']:.2f} it/s, camera {res.camera}")
     assert e1 <= 0.4 * e0, (e0, e1)  # >= 60 % lower
-    assert a1 <= 0.6 * a0, (a0, a1)  # >= 40 % lower
     # bookkeeping of the result
     assert len(calls) == SYN_SETTINGS["iterations"] and res.index == 3 and res.status == "ok"
     np.testing.assert_array_equal(res.cam_from_world[0], np.eye(4))  # the first pose is fixed
@@ -372,6 +369,8 @@ def test_ba_recovers_calibration_and_poses(synthetic_window):
     assert int(obs.max()) <= SYN_FRAMES and float((obs > 0).float().mean()) > 0.9
     assert res.loss_history[-1] < 0.5 * res.loss_history[0]
     assert res.timings["iterations"] == SYN_SETTINGS["iterations"] and res.timings["iterations_per_s"] > 0
+    if a1 > 0.6 * a0:  # issue 4 also asks for >= 40 % lower ATE: not reached yet (see the mapping report)
+        pytest.xfail(f"known gap (issue 4): window ATE {a0 * 100:.2f} -> {a1 * 100:.2f} cm is not >= 40 % lower")
 
 
 def test_ba_with_frozen_calibration_keeps_projection_error(synthetic_window):
@@ -399,7 +398,9 @@ def test_ba_calibration_converges_from_consistent_structure(synthetic_window):
     seq, _ = synthetic_window
     prior = GroundTruthFrontend(seq).infer(seq.frames(), seq.images)
     prior.camera = seq.camera
-    ba = SubmapBA(prior, BASettings(**{**SYN_SETTINGS, "iterations": 20}), "cpu")
+    # the Gaussians stay where they are (no anchoring to the perturbed calibration)
+    ba = SubmapBA(prior, BASettings(**{**SYN_SETTINGS, "iterations": 20, "lr_pp": 0.3, "init_scale_factor": 0.1,
+                                       "anchor_gaussians": False}), "cpu")
     with torch.no_grad():
         ba.calib.log_f += math.log(1.08)
         ba.calib.pp += torch.tensor([0.03 * SYN_W, 0.03 * SYN_H])

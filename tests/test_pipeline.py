@@ -121,3 +121,56 @@ def test_kill_after_first_submap_then_resume_matches(full_run, sequence_folder, 
     assert a.shape == b.shape
     assert np.abs(a[:, 1:4] - b[:, 1:4]).max() < 1e-4
     assert np.abs(np.abs((a[:, 4:] * b[:, 4:]).sum(1)) - 1).max() < 1e-6
+
+
+def test_out_of_memory_is_retried_with_smaller_chunks(caplog):
+    from colmap_vggtgs.config import BASettings
+    from colmap_vggtgs.pipeline import _retry_on_oom, _shrink_ba
+
+    holder = [BASettings(views_per_iter=0)]
+    seen = []
+
+    def fn():
+        seen.append(holder[0].views_per_iter)
+        if len(seen) < 3:
+            raise RuntimeError("CUDA out of memory. Tried to allocate 2.00 GiB")
+        return "ok"
+
+    assert _retry_on_oom(fn, _shrink_ba(holder), "test") == "ok"
+    assert seen == [0, 4, 2]
+    assert "ran out of GPU memory" in caplog.text
+    with pytest.raises(RuntimeError, match="unrelated"):
+        _retry_on_oom(lambda: (_ for _ in ()).throw(RuntimeError("unrelated")), _shrink_ba(holder), "test")
+
+
+@pytest.mark.slow
+def test_failed_window_is_reported_and_the_run_goes_on(sequence_folder, tmp_path):
+    from colmap_vggtgs.errors import FrontendError
+    from colmap_vggtgs.frontend.synthetic import GroundTruthFrontend
+    from colmap_vggtgs.pipeline import reconstruct
+
+    seq, images = sequence_folder
+    gt = GroundTruthFrontend(seq, runner.PERTURB)
+    calls = []
+
+    class FailSecondWindow:
+        name = "synthetic"
+
+        def infer(self, frames, imgs):
+            calls.append(len(calls))
+            if len(calls) == 2:
+                raise FrontendError("textureless window (injected)")
+            return gt.infer(frames, imgs)
+
+    out = tmp_path / "out"
+    cheap = runner.settings().merged({"ba": {"iterations": 8, "densify_from": 100}, "tracking": {"iterations": 2}})
+    reconstruct(images, out, cheap, progress=False, frontend=FailSecondWindow())
+    assert len(calls) >= 2, "the sequence must have at least two windows for this test"
+    assert (out / "COMPLETE").exists()
+    summary = json.loads((out / "summary.json").read_text())
+    failed = [d for d in summary["degenerate"] if d["status"] == "failed"]
+    assert failed and failed[0]["submap"] == 1 and "injected" in failed[0]["message"]
+    if len(calls) >= 3:
+        assert summary["alignment"]["breaks"], "windows 0 and 2 share no keyframe: the chain must say so"
+    assert len(_traj(out)) == runner.SEQUENCE["num_frames"]
+    assert "frontend failed" in (out / "run.log").read_text()

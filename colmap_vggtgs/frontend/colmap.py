@@ -38,6 +38,7 @@ at least two registered frames and ``min_points3D`` points raises :class:`Fronte
 from __future__ import annotations
 
 import logging
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -109,7 +110,7 @@ class ColmapFrontend:
 
         # COLMAP's own (glog) progress lines are very chatty; keep them unless debugging.
         old_level = pycolmap.logging.minloglevel
-        if not logger.isEnabledFor(logging.DEBUG):
+        if not os.environ.get("COLMAP_VGGTGS_COLMAP_LOG"):
             pycolmap.logging.minloglevel = 2  # errors only
         try:
             return self._run_colmap(pycolmap, frames, images, work)

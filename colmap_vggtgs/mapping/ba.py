@@ -41,6 +41,7 @@ from .losses import (apply_exposure, depth_loss, iso_loss, normalized_confidence
 logger = logging.getLogger(__name__)
 
 COVERED_ALPHA = 0.5  # SubmapResult.depth is 0 where the final rendered alpha is below this
+ANCHOR_UNDISTORT_ITERS = 10  # Gauss-Newton steps when re-lifting anchored Gaussians
 FINAL_RENDER_BATCH = 8  # views per render call when producing the final depth / observations
 
 
@@ -88,7 +89,10 @@ class SubmapBA:
         self.conf_tilde = normalized_confidence(conf, self.prior_depth, settings.c_max, settings.eps)
         self.image_mask = valid_image_mask(self.images, settings.black_threshold)  # V^I, [S, H, W]
 
-        g = init_gaussians_from_prior(prior, prior.camera, settings.init_stride, dev)
+        g, host = init_gaussians_from_prior(prior, prior.camera, settings.init_stride, dev, return_host=True,
+                                            scale_factor=settings.init_scale_factor)
+        # host frame of every Gaussian (the frame it was back-projected from); see _anchored_means
+        self.host = host
         if settings.sh_degree > 0:
             K = (settings.sh_degree + 1) ** 2 - 1
             g.sh_rest = torch.zeros(len(g), K, 3, dtype=torch.float32, device=dev)
@@ -139,9 +143,60 @@ class SubmapBA:
         self.init_time = time.perf_counter() - t0
 
     # -- current state --------------------------------------------------------
-    def gaussians(self) -> Gaussians:
+    def gaussians(self, anchored: bool = False) -> Gaussians:
         p = self.params
-        return Gaussians(p["means"], p["quats"], p["log_scales"], p["opacity_logits"], p["sh_dc"], p["sh_rest"])
+        means = self._anchored_means() if anchored else p["means"]
+        return Gaussians(means, p["quats"], p["log_scales"], p["opacity_logits"], p["sh_dc"], p["sh_rest"])
+
+    def _anchored_means(self) -> torch.Tensor:
+        """World means [N, 3] whose value equals ``params["means"]`` but whose derivatives also
+        carry each Gaussian along with its host frame's pose and the intrinsics.
+
+        A Gaussian back-projected from host frame h at pixel u and depth z keeps (u, z) fixed
+        when the calibration or T_h changes (the host-frame, inverse-depth-style parameterisation
+        of direct methods such as DSO). Without it every frame's own Gaussians pin that frame's
+        pose and the shared intrinsics to their initial values: an 8 % focal change must otherwise
+        be followed by lateral moves of ~8 % of every Gaussian's offset from the optical axis,
+        hundreds of iterations at the means' learning rate.
+        """
+        X = self.params["means"]
+        if not self.settings.anchor_gaussians or self.S < 1 or X.shape[0] == 0:
+            return X
+        if self.host.shape[0] != X.shape[0]:
+            self.host = self._assign_hosts(X.detach())
+        T = self.poses().to(torch.float32)[self.host]  # [N, 4, 4] live host poses
+        k = self.calib()
+        X_live = _carry_means(X.detach(), k.detach(), T.detach(), k, T)
+        return X + (X_live - X_live.detach())
+
+    @torch.no_grad()
+    def _anchor_state(self):
+        if not self.settings.anchor_gaussians or self.params["means"].shape[0] == 0:
+            return None
+        if self.host.shape[0] != self.params["means"].shape[0]:
+            self.host = self._assign_hosts(self.params["means"].detach())
+        return self.calib().clone(), self.poses().to(torch.float32)[self.host].clone()
+
+    @torch.no_grad()
+    def _follow_anchors(self, before) -> None:
+        """After a step: move every Gaussian with its host pose and the intrinsics (fixed host
+        pixel and depth), the state change that the anchored gradients assumed."""
+        if before is None:
+            return
+        k0, T0 = before
+        k1, T1 = self._anchor_state()
+        X = self.params["means"]
+        X.copy_(_carry_means(X, k0, T0, k1, T1))
+
+    @torch.no_grad()
+    def _assign_hosts(self, X: torch.Tensor) -> torch.Tensor:
+        """[N] host frame per Gaussian: the frame that sees it closest to the optical axis."""
+        T = self.poses().to(torch.float32)
+        xc = torch.einsum("sij,nj->sni", T[:, :3, :3], X) + T[:, None, :3, 3]
+        z = xc[..., 2]
+        r = torch.where(z > 1e-6, (xc[..., :2] / z.clamp(min=1e-6)[..., None]).norm(dim=-1),
+                        torch.full_like(z, float("inf")))
+        return r.argmin(0)
 
     def exposure(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(a, b), each [S]."""
@@ -182,7 +237,7 @@ class SubmapBA:
         s = self.settings
         T = self.poses()[views].to(torch.float32)
         calib = self.calib()
-        out = render(self.gaussians(), T, calib, self.W, self.H, sh_degree=s.sh_degree,
+        out = render(self.gaussians(anchored=True), T, calib, self.W, self.H, sh_degree=s.sh_degree,
                      backend=s.render_backend, tile_size=self.tile_size)
         a, b = self.exposure()
         observed = apply_exposure(self.images[views], a[views], b[views])  # paper: I' = exp(a) I + b
@@ -219,7 +274,9 @@ class SubmapBA:
             return terms
         if out.means2d.grad is not None and it <= s.densify_until:
             self.stats.accumulate(out.means2d.grad, out.radii, self.W, self.H)
+        before = self._anchor_state()
         self.optimizer.step()
+        self._follow_anchors(before)
         if not self._params_finite():
             self._revert(f"non-finite parameters after the step of iteration {it}")
             self._record(terms)
@@ -331,6 +388,25 @@ class SubmapBA:
             status=status,
             message=message,
         )
+
+
+def _carry_means(X: torch.Tensor, k_from: torch.Tensor, T_from: torch.Tensor, k_to: torch.Tensor,
+                 T_to: torch.Tensor) -> torch.Tensor:
+    """World points [N, 3] moved so that their pixel and depth in their host cameras stay the
+    same when the host poses change from ``T_from`` to ``T_to`` [N, 4, 4] (cam_from_world) and
+    the calibration from ``k_from`` to ``k_to`` [9] (fx, fy, cx, cy, k1, k2, k3, p1, p2)."""
+    from ..camera import distort_normalized, unproject_pixels
+
+    R0, t0 = T_from[:, :3, :3], T_from[:, :3, 3]
+    xc = torch.einsum("nij,nj->ni", R0, X) + t0
+    z = xc[:, 2:3]
+    zs = torch.where(z.abs() > 1e-6, z, torch.full_like(z, 1e-6))
+    ud, vd = distort_normalized(xc[:, 0] / zs[:, 0], xc[:, 1] / zs[:, 0], *k_from[4:9])
+    u = torch.stack([ud, vd], -1) * k_from[:2] + k_from[2:4]  # host pixel
+    xn = unproject_pixels(u, k_to, iterations=ANCHOR_UNDISTORT_ITERS)
+    xc1 = torch.cat([xn * z, z], -1)
+    R1, t1 = T_to[:, :3, :3], T_to[:, :3, 3]
+    return torch.einsum("nji,nj->ni", R1, xc1 - t1)
 
 
 def _check_prior(prior: WindowPrior) -> tuple[int, int, int]:

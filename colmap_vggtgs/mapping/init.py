@@ -52,7 +52,8 @@ def nearest_neighbour_distance(points: np.ndarray) -> np.ndarray:
 
 
 def init_gaussians_from_prior(prior: WindowPrior, camera: Camera, stride: int,
-                              device: torch.device | str = "cpu") -> Gaussians:
+                              device: torch.device | str = "cpu", *, return_host: bool = False,
+                              scale_factor: float = 0.1):
     """Create one Gaussian per ``stride``-th valid depth pixel of every frame of the window.
 
     Args:
@@ -62,10 +63,14 @@ def init_gaussians_from_prior(prior: WindowPrior, camera: Camera, stride: int,
         stride: pixel stride of the sampling grid (every ``stride``-th row and column, the grid
             centred in the image).
         device: where the returned tensors live.
+        scale_factor: initial isotropic scale as a fraction of the nearest-neighbour distance
+            (the paper's 0.1; larger values cover more of the image at the start, which small
+            images with few iterations need).
 
     Returns:
         Gaussians in the window (submap) frame, float32, with ``sh_rest`` of shape [N, 0, 3]
-        and ``observations`` None.
+        and ``observations`` None. With ``return_host``: ``(gaussians, host)``, ``host`` [N] int64
+        the frame each Gaussian was back-projected from.
     """
     if stride < 1:
         raise ValueError(f"stride must be >= 1, got {stride}")
@@ -83,7 +88,7 @@ def init_gaussians_from_prior(prior: WindowPrior, camera: Camera, stride: int,
     gy, gx = np.meshgrid(rows, cols, indexing="ij")
     pix = torch.as_tensor(np.stack([gx, gy], -1).reshape(-1, 2), dtype=torch.float64)
     xy = unproject_pixels(pix, params).numpy()  # [P, 2] undistorted normalised coordinates
-    means, colors, log_scales = [], [], []
+    means, colors, log_scales, hosts = [], [], [], []
     for i in range(S):
         d = prior.depth[i][gy, gx].reshape(-1).astype(np.float64)
         keep = prior.valid[i][gy, gx].reshape(-1) & np.isfinite(d) & (d > MIN_DEPTH)
@@ -97,7 +102,8 @@ def init_gaussians_from_prior(prior: WindowPrior, camera: Camera, stride: int,
         d_nn = nearest_neighbour_distance(pts_world)
         means.append(pts_world)
         colors.append(rgb)
-        log_scales.append(np.log(0.1 * d_nn))
+        log_scales.append(np.log(scale_factor * d_nn))
+        hosts.append(np.full(len(pts_world), i, dtype=np.int64))
     if not means:
         raise OptimizationError("no valid depth pixels in the window prior: cannot initialise Gaussians "
                                 "(check the frontend's depth and validity masks)")
@@ -108,7 +114,7 @@ def init_gaussians_from_prior(prior: WindowPrior, camera: Camera, stride: int,
     quats = torch.zeros(n, 4, dtype=torch.float32, device=device)
     quats[:, 0] = 1.0
     logger.debug("initialised %d Gaussians from %d frames (stride %d)", n, S, stride)
-    return Gaussians(
+    g = Gaussians(
         means=means_t,
         quats=quats,
         log_scales=ls[:, None].expand(n, 3).contiguous(),
@@ -116,3 +122,6 @@ def init_gaussians_from_prior(prior: WindowPrior, camera: Camera, stride: int,
         sh_dc=rgb_to_sh_dc(rgb_t),
         sh_rest=torch.zeros(n, 0, 3, dtype=torch.float32, device=device),
     )
+    if return_host:
+        return g, torch.as_tensor(np.concatenate(hosts), device=device)
+    return g
