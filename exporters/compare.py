@@ -50,36 +50,24 @@ TUM_MAX_DT = 0.02  # s, association tolerance of TUM timestamps (as in the TUM t
 # ---------------------------------------------------------------------------
 # metrics
 # ---------------------------------------------------------------------------
-def calibration_errors(cam: Camera, ref: Camera, stride: int = 8) -> dict:
-    """Projection and ray error of ``cam`` against ``ref`` over ``ref``'s image.
+def calibration_errors(cam: Camera, ref: Camera) -> dict:
+    """Projection and ray error of ``cam`` against ``ref`` on the paper's 41x31 grid.
 
-    For pixels p on a grid (every ``stride`` px, OpenCV convention) the ray of ``ref`` through
-    p is projected by ``cam`` (projection error |cam(ref^-1(p)) - p|, px) and compared with the
-    ray of ``cam`` through p (ray error, degrees). ``cam`` is rescaled to ``ref``'s size first.
-    Pixels outside either model's valid (monotonic) field of view are skipped.
+    A thin view of :func:`colmap_vggtgs.eval.calibration.calibration_errors` (reference-camera
+    rays projected through ``cam``; ray angle at the same pixel; ``cam`` rescaled to ``ref``'s
+    size; grid points outside either model's monotonic field of view are left out).
     """
-    if (cam.width, cam.height) != (ref.width, ref.height):
-        cam = cam.scaled(ref.width, ref.height)
-    ys, xs = np.mgrid[0:ref.height:stride, 0:ref.width:stride]
-    px = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
-    xy_ref = ref.unproject(px)
-    back, ok_ref = ref.project(np.concatenate([xy_ref, np.ones((len(px), 1))], 1))
-    ok = ok_ref & (np.linalg.norm(back - px, axis=1) < 1e-3)
-    uv, ok_cam = cam.project(np.concatenate([xy_ref, np.ones((len(px), 1))], 1))
-    ok &= ok_cam
-    xy_cam = cam.unproject(px)
-    back_c, ok_c = cam.project(np.concatenate([xy_cam, np.ones((len(px), 1))], 1))
-    ok &= ok_c & (np.linalg.norm(back_c - px, axis=1) < 1e-3)
-    if not ok.any():
+    from colmap_vggtgs.eval.calibration import calibration_errors as _errors
+
+    e = _errors(ref, cam)
+    n = max(e.num_points, 1)
+    valid = 1.0 - e.num_failed / n
+    if valid <= 0:
         return {"projection_px_mean": None, "projection_px_max": None, "ray_deg_mean": None,
                 "ray_deg_max": None, "valid_fraction": 0.0}
-    proj = np.linalg.norm(uv[ok] - px[ok], axis=1)
-    r1 = np.concatenate([xy_ref[ok], np.ones((ok.sum(), 1))], 1)
-    r2 = np.concatenate([xy_cam[ok], np.ones((ok.sum(), 1))], 1)
-    ang = np.degrees(np.arctan2(np.linalg.norm(np.cross(r1, r2), axis=1), (r1 * r2).sum(1)))
-    return {"projection_px_mean": float(proj.mean()), "projection_px_max": float(proj.max()),
-            "ray_deg_mean": float(ang.mean()), "ray_deg_max": float(ang.max()),
-            "valid_fraction": float(ok.mean())}
+    return {"projection_px_mean": float(e.proj_err_px), "projection_px_max": float(e.proj_err_max_px),
+            "ray_deg_mean": float(e.ray_err_deg), "ray_deg_max": float(e.ray_err_max_deg),
+            "focal_rel_err": float(e.focal_rel_err), "valid_fraction": float(valid)}
 
 
 def _centres_and_rotations(cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
