@@ -107,7 +107,7 @@ class BASettings:
     lr_dist: float = 2e-3  # on rho
     lr_exposure: float = 1e-2
     weight_decay: float = 0.01  # AdamW weight decay (Gaussians only)
-    anchor_gaussians: bool = True  # Gaussians follow their host frame's pose and the intrinsics (see ba.py)
+    anchor_gaussians: bool = False  # Gaussians follow their host frame's pose and the calibration (ba.py); needs init_scale_factor ~0.3
     densify_from: int = 100  # first densification iteration
     densify_until: int = 450  # last densification iteration
     densify_every: int = 100

@@ -313,9 +313,11 @@ SYN_W, SYN_H, SYN_FRAMES = 64, 48, 6
 # are raised; no densification (too few iterations for its statistics). At 64x48 with stride 4
 # the paper's initial scale (0.1 x the nearest-neighbour distance) leaves ~60 % of every image
 # uncovered, and the photometric loss then rewards a larger focal length (bigger footprints);
-# 0.3 covers the images from the start.
+# 0.3 covers the images from the start. anchor_gaussians: each Gaussian keeps its host pixel and
+# depth when the calibration or its host pose changes (without it every frame's own Gaussians pin
+# the calibration to the prior: 3.96 -> 3.93 px).
 SYN_SETTINGS = dict(iterations=40, init_stride=4, densify_every=0, lr_focal=5e-3, lr_pp=0.1, lr_dist=5e-3,
-                    init_scale_factor=0.3)
+                    init_scale_factor=0.3, anchor_gaussians=True)
 
 
 @pytest.fixture(scope="module")
