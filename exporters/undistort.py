@@ -41,11 +41,16 @@ def write_undistorted(out_dir: str | os.PathLike, *, model_dir: str | os.PathLik
         opts = pycolmap.UndistortCameraOptions()
         if max_image_size > 0:
             opts.max_image_size = int(max_image_size)
+        old_level = pycolmap.logging.minloglevel
+        if not os.environ.get("COLMAP_VGGTGS_COLMAP_LOG"):
+            pycolmap.logging.minloglevel = 2  # COLMAP's per-image lines: errors only
         try:
             pycolmap.undistort_images(output_path=str(tmp), input_path=str(model_dir),
                                       image_path=str(image_dir), undistort_options=opts)
         except (RuntimeError, ValueError) as e:  # pycolmap reports I/O failures as RuntimeError
             raise ExportError(f"cannot write the undistorted dataset to {final}: {e}") from e
+        finally:
+            pycolmap.logging.minloglevel = old_level
         sparse = tmp / "sparse"
         files = [p for p in sparse.iterdir() if p.is_file()] if sparse.is_dir() else []
         if not files:
