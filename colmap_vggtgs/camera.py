@@ -282,3 +282,34 @@ def backproject_depth(depth: torch.Tensor, params: torch.Tensor, stride: int = 1
     xy = unproject_pixels(grid, params)
     z = depth[..., ::stride, ::stride].to(params.dtype)
     return torch.cat([xy * z[..., None], z[..., None]], dim=-1)
+
+
+def undistort_pixels_np(camera: "Camera", pixels: np.ndarray, tol: float = 1e-10,
+                        max_iterations: int = 100) -> tuple[np.ndarray, np.ndarray]:
+    """Undistorted normalised coordinates [N, 2] (float64) of pixels [N, 2], iterated to
+    convergence, and a mask [N] of pixels the model maps back inside its monotonic field
+    of view (Newton converged and r^2 < max_radius2). Numpy twin of :func:`unproject_pixels`
+    for evaluation and ray casting, where a fixed iteration count is not enough."""
+    k = (camera.k1, camera.k2, camera.k3, camera.p1, camera.p2)
+    pixels = np.asarray(pixels, dtype=np.float64)
+    ud = (pixels[:, 0] - camera.cx) / camera.fx
+    vd = (pixels[:, 1] - camera.cy) / camera.fy
+    u, v = ud.copy(), vd.copy()
+    for _ in range(max_iterations):
+        eu, ev = distort_normalized(u, v, *k)
+        eu, ev = eu - ud, ev - vd
+        if np.all(np.abs(eu) + np.abs(ev) < tol):
+            break
+        a00, a01, a10, a11 = distortion_jacobian(u, v, *k)
+        det = a00 * a11 - a01 * a10
+        det = np.where(np.abs(det) < 1e-12, 1e-12, det)
+        du = (a11 * eu - a01 * ev) / det
+        dv = (-a10 * eu + a00 * ev) / det
+        # Damp huge steps (a diverging pixel must not overflow; it is flagged below).
+        step = np.maximum(1.0, np.hypot(du, dv) / 0.5)
+        u, v = u - du / step, v - dv / step
+    eu, ev = distort_normalized(u, v, *k)
+    ok = (np.abs(eu - ud) + np.abs(ev - vd) < max(tol, 1e-8)) & (u * u + v * v < camera.max_radius2())
+    ok &= np.isfinite(u) & np.isfinite(v)
+    return np.stack([u, v], axis=1), ok
+

@@ -391,25 +391,12 @@ def undistort_pixels_exact(camera: Camera, pixels: np.ndarray, tol: float = 1e-1
     the re-distorted point matches to ``tol``: the same result as
     :func:`colmap_vggtgs.camera.unproject_pixels`, iterated to convergence.
     """
-    from .camera import distort_normalized, distortion_jacobian
+    from .camera import undistort_pixels_np
 
-    k = (camera.k1, camera.k2, camera.k3, camera.p1, camera.p2)
-    ud = (pixels[:, 0] - camera.cx) / camera.fx
-    vd = (pixels[:, 1] - camera.cy) / camera.fy
-    u, v = ud.copy(), vd.copy()
-    for _ in range(max_iterations):
-        eu, ev = distort_normalized(u, v, *k)
-        eu, ev = eu - ud, ev - vd
-        if max(np.abs(eu).max(), np.abs(ev).max()) < tol:
-            break
-        a00, a01, a10, a11 = distortion_jacobian(u, v, *k)
-        det = a00 * a11 - a01 * a10
-        det = np.where(np.abs(det) < 1e-12, 1e-12, det)
-        u = u - (a11 * eu - a01 * ev) / det
-        v = v - (-a10 * eu + a00 * ev) / det
-    else:
-        logger.warning("undistortion did not converge to %.1e for every pixel", tol)
-    return np.stack([u, v], axis=1)
+    xy, ok = undistort_pixels_np(camera, pixels, tol, max_iterations)
+    if not ok.all():
+        logger.warning("undistortion did not converge to %.1e for %d pixels", tol, int((~ok).sum()))
+    return xy
 
 
 _RAY_CACHE: dict = {}
