@@ -95,6 +95,39 @@ def test_rgb_loss_ignores_black_borders():
     assert float(rgb_loss(shifted, obs, mask, 0.0)) == pytest.approx(0.05, rel=1e-4)
 
 
+def test_ssim_band_filter_equals_conv2d_reference():
+    """The separable band-matrix SSIM equals the 3DGS conv2d formulation (zero padding),
+    values and gradients, on odd sizes where the window overlaps every border."""
+    import torch.nn.functional as F
+
+    from colmap_vggtgs.mapping.losses import (SSIM_C1, SSIM_C2, SSIM_SIGMA, SSIM_WINDOW,
+                                              _gaussian_window, ssim_map)
+
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(2, 23, 37, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    y = torch.rand(2, 23, 37, 3, generator=g, dtype=torch.float64)
+
+    def reference(a, b):
+        C, H, W, K = a.shape
+        a = a.permute(0, 3, 1, 2).reshape(C * K, 1, H, W)
+        b = b.permute(0, 3, 1, 2).reshape(C * K, 1, H, W)
+        w = _gaussian_window(SSIM_WINDOW, SSIM_SIGMA, a.dtype, a.device)
+        conv = lambda t: F.conv2d(t, w, padding=SSIM_WINDOW // 2)  # noqa: E731
+        mx, my = conv(a), conv(b)
+        sxx, syy, sxy = conv(a * a) - mx * mx, conv(b * b) - my * my, conv(a * b) - mx * my
+        s = ((2 * mx * my + SSIM_C1) * (2 * sxy + SSIM_C2)
+             / ((mx * mx + my * my + SSIM_C1) * (sxx + syy + SSIM_C2)))
+        return s.reshape(C, K, H, W).mean(1)
+
+    ours, ref = ssim_map(x, y), reference(x, y)
+    assert ours.shape == (2, 23, 37)
+    assert torch.allclose(ours, ref, rtol=0, atol=1e-12)
+    w = torch.rand(2, 23, 37, generator=g, dtype=torch.float64)
+    (ga,) = torch.autograd.grad((ours * w).sum(), x)
+    (gb,) = torch.autograd.grad((reference(x, y) * w).sum(), x)
+    assert torch.allclose(ga, gb, rtol=0, atol=1e-12)
+
+
 def test_iso_loss_physical_scales():
     ls = torch.log(torch.tensor([[1.0, 2.0, 3.0], [0.5, 0.5, 0.5]]))
     # (|1-2| + 0 + |3-2| + 0) / (3 * 2)

@@ -34,10 +34,48 @@ def valid_image_mask(images: torch.Tensor, black_threshold: float) -> torch.Tens
 
 
 def _gaussian_window(size: int, sigma: float, dtype, device) -> torch.Tensor:
+    """The 2D window [1, 1, k, k] (outer product of the 1D Gaussian taps)."""
+    g = _gaussian_taps(size, sigma, dtype, device)
+    return (g[:, None] * g[None, :])[None, None]
+
+
+def _gaussian_taps(size: int, sigma: float, dtype, device) -> torch.Tensor:
     x = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2
     g = torch.exp(-(x * x) / (2 * sigma * sigma))
-    g = g / g.sum()
-    return (g[:, None] * g[None, :])[None, None]  # [1, 1, k, k]
+    return g / g.sum()
+
+
+_BAND_CACHE: dict = {}
+
+
+def _band_matrix(n: int, size: int, sigma: float, dtype, device) -> torch.Tensor:
+    """[n, n] matrix B with (B v)_i = sum_k g_k v_{i+k-size//2}, zero outside 0..n-1.
+
+    Filtering rows and columns with it equals a zero-padded 2D convolution with the separable
+    window; two matrix products are much cheaper than a depthwise 11x11 convolution, whose
+    backward pass dominated a CPU BA iteration."""
+    key = (n, size, sigma, dtype, str(device))
+    B = _BAND_CACHE.get(key)
+    if B is None:
+        g = _gaussian_taps(size, sigma, torch.float64, "cpu")
+        pad = size // 2
+        idx = torch.arange(n)
+        off = idx[None, :] - idx[:, None] + pad  # column j, row i -> tap j - i + pad
+        inside = (off >= 0) & (off < size)
+        B = torch.where(inside, g[off.clamp(0, size - 1)], torch.zeros((), dtype=torch.float64))
+        B = B.to(dtype=dtype, device=device)
+        if len(_BAND_CACHE) > 32:
+            _BAND_CACHE.clear()
+        _BAND_CACHE[key] = B
+    return B
+
+
+def gaussian_blur(x: torch.Tensor, window: int = SSIM_WINDOW, sigma: float = SSIM_SIGMA) -> torch.Tensor:
+    """Zero-padded Gaussian filtering of [..., H, W] (same as conv2d with padding window//2)."""
+    H, W = x.shape[-2:]
+    Bh = _band_matrix(H, window, sigma, x.dtype, x.device)
+    Bw = _band_matrix(W, window, sigma, x.dtype, x.device)
+    return Bh @ x @ Bw.T
 
 
 def ssim_map(x: torch.Tensor, y: torch.Tensor, window: int = SSIM_WINDOW,
@@ -47,18 +85,16 @@ def ssim_map(x: torch.Tensor, y: torch.Tensor, window: int = SSIM_WINDOW,
     Gaussian window, zero padding and constants as in 3DGS.
     """
     C, H, W, K = x.shape
-    xs = x.permute(0, 3, 1, 2).reshape(C * K, 1, H, W)
-    ys = y.permute(0, 3, 1, 2).reshape(C * K, 1, H, W)
-    w = _gaussian_window(window, sigma, x.dtype, x.device)
-    pad = window // 2
-    mu_x = F.conv2d(xs, w, padding=pad)
-    mu_y = F.conv2d(ys, w, padding=pad)
-    sxx = F.conv2d(xs * xs, w, padding=pad) - mu_x * mu_x
-    syy = F.conv2d(ys * ys, w, padding=pad) - mu_y * mu_y
-    sxy = F.conv2d(xs * ys, w, padding=pad) - mu_x * mu_y
+    xs = x.permute(0, 3, 1, 2)
+    ys = y.permute(0, 3, 1, 2)
+    stats = gaussian_blur(torch.stack([xs, ys, xs * xs, ys * ys, xs * ys]), window, sigma)
+    mu_x, mu_y, exx, eyy, exy = stats.unbind(0)
+    sxx = exx - mu_x * mu_x
+    syy = eyy - mu_y * mu_y
+    sxy = exy - mu_x * mu_y
     num = (2 * mu_x * mu_y + SSIM_C1) * (2 * sxy + SSIM_C2)
     den = (mu_x * mu_x + mu_y * mu_y + SSIM_C1) * (sxx + syy + SSIM_C2)
-    return (num / den).reshape(C, K, H, W).mean(dim=1)
+    return (num / den).mean(dim=1)
 
 
 def rgb_loss(rendered: torch.Tensor, observed: torch.Tensor, mask: torch.Tensor,
