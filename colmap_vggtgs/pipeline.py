@@ -35,15 +35,29 @@ class RunResult:
 
 @dataclass
 class _Timer:
+    """Wall time per stage (seconds, summed over calls) and, when CUDA is in use, the peak
+    GPU memory allocated while each stage ran (MiB, max over calls)."""
+
     timings: dict[str, float] = field(default_factory=dict)
+    gpu_peak_mib: dict[str, float] = field(default_factory=dict)
+    cuda: bool = False
 
     @contextmanager
     def stage(self, name: str):
+        if self.cuda:
+            import torch
+
+            torch.cuda.reset_peak_memory_stats()
         t0 = time.perf_counter()
         try:
             yield
         finally:
             self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
+            if self.cuda:
+                import torch
+
+                peak = torch.cuda.max_memory_allocated() / 2**20
+                self.gpu_peak_mib[name] = max(self.gpu_peak_mib.get(name, 0.0), peak)
 
 
 def resolve_device(name: str):
@@ -132,6 +146,7 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
     file_handler = _attach_run_log(out_dir)
     try:
         device = resolve_device(settings.device)
+        timer.cuda = device.type == "cuda"
         if settings.device == "auto" and device.type == "cpu":
             settings = adapt_settings_for_cpu(settings, user_keys or set())
         if state.get("settings_hash") and resume:
@@ -199,6 +214,8 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
             summary = _export(out_dir, input_path, frames, source, submaps, world_from_submap, cam_from_world,
                               kf_indices, kf_cam_from_world, settings, events, align_report, timer,
                               time.perf_counter() - t_start, device, frontend_name)
+        if timer.cuda:
+            runfolder.update_state(out_dir, gpu_peak_mib=timer.gpu_peak_mib)
         runfolder.mark_complete(out_dir)
         from .exporters.report import format_summary_table
 
@@ -231,59 +248,101 @@ def _load_json(path: Path):
 
 def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: Path, resume: bool,
                  progress: bool, timer: _Timer, workers: int = 1, ray_address=None, frontend=None):
+    """Priors on the driver, bundle adjustment through an executor (in process, or Ray tasks
+    with ``workers > 1`` / ``ray_address``: the frontend of window i+1 runs while the BA of
+    window i does). Finished submaps come back as ``distributed.StoredSubmap``s: their
+    Gaussians and depth stay in ``OUT/submaps/NNN`` until a later stage reads them."""
+    from . import distributed
     from .frontend import make_frontend
-    from .mapping import run_submap_ba
-    from .mapping.store import load_submap, save_submap
+    from .mapping.store import load_submap
 
-    submaps: list[SubmapResult] = []
+    cache = distributed.SubmapCache()
+    done: dict[int, SubmapResult] = {}
     events: list[dict] = []
     sub_root = out_dir / "submaps"
     sub_root.mkdir(exist_ok=True)
-    for wi, window in enumerate(windows):
-        folder = sub_root / f"{wi:03d}"
-        if resume and folder.is_dir():
-            try:
-                res = load_submap(folder)
-                submaps.append(res)
-                log.info("resume: submap %d loaded from %s", wi, folder)
-                continue
-            except Exception as e:  # a damaged folder is recomputed, not fatal
-                log.warning("submap %d in %s could not be loaded (%s); recomputing it", wi, folder, e)
-        if frontend is None:
-            with timer.stage("frontend_init"):
-                frontend = make_frontend(settings.frontend, device)
-            log.info("frontend: %s", frontend.name)
-            runfolder.update_state(out_dir, frontend=frontend.name)
-        wframes = [frames[i] for i in window]
-        with timer.stage("load_images"):
-            images = np.stack([source.load(f) for f in wframes])
-        log.info("window %d/%d: %d keyframes (frames %d..%d)", wi + 1, len(windows), len(window),
-                 window[0], window[-1])
-        try:
-            with timer.stage("frontend"):
-                prior = _retry_on_oom(lambda: frontend.infer(wframes, images), _shrink_frontend(frontend),
-                                      f"window {wi}: frontend")
-        except FrontendError as e:
-            log.warning("window %d: frontend failed (%s); its frames become non-keyframes", wi, e)
-            events.append({"window": wi, "kind": "frontend_failure", "message": str(e)})
-            continue
-        with timer.stage("ba"):
-            with _progress(progress, settings.ba.iterations, f"BA {wi + 1}/{len(windows)}") as bar:
+    executor = distributed.make_executor(workers, ray_address, device)
+    if not executor.in_process:
+        log.info("bundle adjustment on %s", executor.describe())
+    overall = _progress(progress and not executor.in_process, len(windows), "BA tasks")
+
+    def collect(out: "distributed.BAOutcome") -> None:
+        wi = out.index
+        for level, name, message in out.logs:  # a Ray worker's log lines, into run.log
+            logging.getLogger(name).log(level, "%s", message)
+        if not executor.in_process:
+            log.info("window %d: bundle adjustment finished on %s in %.1f s", wi, out.worker, out.seconds)
+            timer.timings["ba_task_total"] = timer.timings.get("ba_task_total", 0.0) + out.seconds
+            overall.update(1)
+        if out.kind == "ba_failure":
+            log.warning("window %d: bundle adjustment failed (%s); skipped", wi, out.message)
+            events.append({"window": wi, "kind": "ba_failure", "message": out.message})
+            return
+        if out.kind != "ok":
+            log.warning("window %d is degenerate: %s", wi, out.message)
+            events.append({"window": wi, "kind": out.kind, "message": out.message})
+        folder = Path(out.folder)
+        if not folder.is_dir():
+            raise InputError(f"window {wi}: the worker {out.worker} wrote its submap to {folder}, which this "
+                             "machine cannot see: with a multi-machine Ray cluster the output folder must be "
+                             "on a filesystem shared by every node")
+        done[wi] = cache.stored(out.header, folder)
+        runfolder.update_state(out_dir, submaps_done=len(done), last_window=wi)
+
+    try:
+        for wi, window in enumerate(windows):
+            folder = sub_root / f"{wi:03d}"
+            if resume and folder.is_dir():
                 try:
-                    ba_settings = [settings.ba]
-                    res = _retry_on_oom(
-                        lambda: run_submap_ba(prior, ba_settings[0], device, index=wi, progress=bar.update),
-                        _shrink_ba(ba_settings), f"window {wi}: bundle adjustment")
-                except OptimizationError as e:
-                    log.warning("window %d: bundle adjustment failed (%s); skipped", wi, e)
-                    events.append({"window": wi, "kind": "ba_failure", "message": str(e)})
+                    done[wi] = cache.stored(load_submap(folder), folder)
+                    log.info("resume: submap %d loaded from %s", wi, folder)
+                    overall.update(1)
                     continue
-        if res.status != "ok":
-            log.warning("window %d is degenerate: %s", wi, res.message)
-            events.append({"window": wi, "kind": res.status, "message": res.message})
-        save_submap(res, folder)
-        submaps.append(res)
-        runfolder.update_state(out_dir, submaps_done=len(submaps), last_window=wi)
+                except Exception as e:  # a damaged folder is recomputed, not fatal
+                    log.warning("submap %d in %s could not be loaded (%s); recomputing it", wi, folder, e)
+            if frontend is None:
+                with timer.stage("frontend_init"):
+                    frontend = make_frontend(settings.frontend, device)
+                log.info("frontend: %s", frontend.name)
+                runfolder.update_state(out_dir, frontend=frontend.name)
+            wframes = [frames[i] for i in window]
+            with timer.stage("load_images"):
+                images = np.stack([source.load(f) for f in wframes])
+            log.info("window %d/%d: %d keyframes (frames %d..%d)", wi + 1, len(windows), len(window),
+                     window[0], window[-1])
+            try:
+                with timer.stage("frontend"):
+                    prior = _retry_on_oom(lambda: frontend.infer(wframes, images), _shrink_frontend(frontend),
+                                          f"window {wi}: frontend")
+            except FrontendError as e:
+                log.warning("window %d: frontend failed (%s); its frames become non-keyframes", wi, e)
+                events.append({"window": wi, "kind": "frontend_failure", "message": str(e)})
+                overall.update(1)
+                continue
+            del images
+            with timer.stage("ba"):  # in process: the BA itself; Ray: waiting for a free slot
+                while executor.pending() >= executor.capacity:
+                    collect(executor.next_done())
+            job = distributed.BAJob(index=wi, prior=prior, settings=settings.ba, seed=int(settings.seed),
+                                    folder=str(folder), device=str(device))
+            with timer.stage("ba"):
+                with _progress(progress and executor.in_process, settings.ba.iterations,
+                               f"BA {wi + 1}/{len(windows)}") as bar:
+                    executor.submit(distributed.run_ba_job, job, progress=bar.update)
+            del prior, job
+            while executor.in_process and executor.pending():
+                collect(executor.next_done())
+        with timer.stage("ba"):
+            while executor.pending():
+                collect(executor.next_done())
+    except ColmapVggtgsError:
+        executor.drain()  # tasks still running save their submaps, for --resume
+        raise
+    finally:
+        executor.close()
+        overall.bar.close()
+    events.sort(key=lambda e: e["window"])  # the in-process order, whatever the completion order
+    submaps = [done[wi] for wi in sorted(done)]
     return submaps, events, (frontend.name if frontend is not None else None)
 
 
