@@ -168,21 +168,6 @@ def main(argv: list[str] | None = None) -> int:
     if gt is not None:
         metrics = evaluate(out, gt, gt_calib=gt_calib, write=True, echo=False)
 
-    colmap = None
-    if args.colmap_baseline:
-        from colmap_vggtgs.exporters.compare import compare_with_colmap
-
-        t0 = time.perf_counter()
-        try:
-            ref = None
-            if gt_calib is not None:
-                ref = out / "gt_calibration.json"
-                ref.write_text(json.dumps(gt_calib.to_dict()))
-            colmap = compare_with_colmap(out, images_dir=images, gt=gt, gt_calib=ref, write=True)
-        except Exception as e:  # the baseline failing is a result, not a crash of the benchmark
-            colmap = {"error": str(e)}
-        colmap["wall_s_measured"] = time.perf_counter() - t0
-
     frontend_s = sum(timings.get(k, 0.0) for k in FRONTEND_STAGES)
     rows = [(k, v, 100.0 * v / wall, peaks.get(k)) for k, v in timings.items()]
     lines = [f"colmap-vggtgs benchmark on {dev_name}",
@@ -205,7 +190,8 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(f"(building the random-weight model took {t_model:.1f} s, not counted)")
     summ = result.summary
     lines.append(f"keyframes {state.get('num_keyframes')}, windows {state.get('num_windows')}, "
-                 f"submaps {summ.get('num_submaps', '?')}, loops {summ.get('loops_accepted', summ.get('num_loops', '?'))}")
+                 f"submaps {summ.get('submaps', '?')}, loops accepted {(summ.get('loops') or {}).get('accepted', '?')} / "
+                 f"rejected {(summ.get('loops') or {}).get('rejected', '?')}")
     if metrics:
         lines.append(f"ours:   ATE all frames {metrics.get('ate_rmse_m', float('nan')):.4f} m "
                      f"({metrics.get('num_frames_matched')} matched), keyframes "
@@ -213,6 +199,34 @@ def main(argv: list[str] | None = None) -> int:
         if "calib_proj_err_px" in metrics:
             lines.append(f"        calibration vs factory: projection {metrics['calib_proj_err_px']:.3f} px, "
                          f"ray {metrics['calib_ray_err_deg']:.4f} deg")
+    def write(colmap):
+        table = "\n".join(lines)
+        (out / "benchmark.json").write_text(json.dumps({
+            "device": dev_name, "frames": n_frames, "wall_s": wall, "timings": timings, "gpu_peak_mib": peaks,
+            "full_fps": n_frames / wall, "backend_fps": n_frames / max(wall - frontend_s, 1e-9),
+            "frontend": args.frontend, "metrics": metrics,
+            "colmap": None if colmap is None else {k: v for k, v in colmap.items() if k != "table"},
+            "table": table}, indent=2, default=str))
+
+    # ours first: the baseline can take long on big inputs
+    print("\n".join(lines), flush=True)
+    write(None)
+    n_ours = len(lines)
+    colmap = None
+    if args.colmap_baseline:
+        from colmap_vggtgs.exporters.compare import compare_with_colmap
+
+        t0 = time.perf_counter()
+        try:
+            ref = None
+            if gt_calib is not None:
+                ref = out / "gt_calibration.json"
+                ref.write_text(json.dumps(gt_calib.to_dict()))
+            colmap = compare_with_colmap(out, images_dir=images, gt=gt, gt_calib=ref, write=True)
+        except Exception as e:  # the baseline failing is a result, not a crash of the benchmark
+            colmap = {"error": str(e)}
+        colmap["wall_s_measured"] = time.perf_counter() - t0
+
     if colmap is not None:
         if "error" in colmap:
             lines.append(f"COLMAP: failed ({colmap['error']}) after {colmap['wall_s_measured']:.1f} s")
@@ -226,14 +240,9 @@ def main(argv: list[str] | None = None) -> int:
             if cal:
                 lines.append(f"        calibration vs factory: projection {cal['projection_px_mean']:.3f} px, "
                              f"ray {cal['ray_deg_mean']:.4f} deg")
-    table = "\n".join(lines)
-    print(table)
-    (out / "benchmark.json").write_text(json.dumps({
-        "device": dev_name, "frames": n_frames, "wall_s": wall, "timings": timings, "gpu_peak_mib": peaks,
-        "full_fps": n_frames / wall, "backend_fps": n_frames / max(wall - frontend_s, 1e-9),
-        "frontend": args.frontend, "metrics": metrics,
-        "colmap": None if colmap is None else {k: v for k, v in colmap.items() if k != "table"},
-        "table": table}, indent=2, default=str))
+    if colmap is not None:
+        print("\n".join(lines[n_ours:]), flush=True)
+        write(colmap)
     return 0
 
 

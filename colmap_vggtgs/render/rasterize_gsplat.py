@@ -7,12 +7,17 @@ here and nowhere else. gsplat is imported lazily so the package imports without 
 
 from __future__ import annotations
 
+import logging
 import math
 
 import torch
 
 from ..errors import ColmapVggtgsError
 from .projection import GSPLAT_PIXEL_OFFSET
+
+
+log = logging.getLogger(__name__)
+_FALLBACK_WARNED = [False]
 
 
 def _gsplat():
@@ -40,7 +45,17 @@ def rasterize_gsplat(means2d: torch.Tensor, conics: torch.Tensor, features: torc
     """
     if not means2d.is_cuda:
         raise ColmapVggtgsError("backend 'gsplat' needs CUDA tensors; use backend='torch' on the CPU")
-    isect_tiles, isect_offset_encode, rasterize_to_pixels = _gsplat()
+    try:
+        isect_tiles, isect_offset_encode, rasterize_to_pixels = _gsplat()
+    except ColmapVggtgsError as e:
+        # A CUDA machine whose gsplat extension cannot build still renders, more slowly.
+        if not _FALLBACK_WARNED[0]:
+            log.warning("%s; falling back to the PyTorch rasterizer on %s", e, means2d.device)
+            _FALLBACK_WARNED[0] = True
+        from .rasterize_torch import rasterize_torch
+
+        return rasterize_torch(means2d, conics, features, opacities, radii, depths, width, height,
+                               background, tile_size=tile_size)
     C = means2d.shape[0]
     dtype = features.dtype
     f32 = lambda t: t.float().contiguous()  # noqa: E731  gsplat's kernels are float32
