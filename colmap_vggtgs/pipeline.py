@@ -319,7 +319,6 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
                 events.append({"window": wi, "kind": "frontend_failure", "message": str(e)})
                 overall.update(1)
                 continue
-            del images
             with timer.stage("ba"):  # in process: the BA itself; Ray: waiting for a free slot
                 while executor.pending() >= executor.capacity:
                     collect(executor.next_done())
