@@ -253,6 +253,8 @@ class RayExecutor:
         self.capacity = self.slots + 1
         cpus = cluster_cpus if ray_address else (os.cpu_count() or 1)
         self.threads = max(1, cpus // self.slots)
+        # max_calls stays Ray's default (1 for GPU tasks): each GPU task gets a fresh worker, so
+        # the GPU Ray assigned is the one CUDA sees (a reused worker keeps its first GPU).
         self._options = {"num_cpus": 1, "num_gpus": 1 if self.gpu else 0, "max_retries": int(max_retries),
                          "retry_exceptions": False}
         if not self._owns:

@@ -137,7 +137,7 @@ def test_two_ray_workers_give_the_same_model_as_one(sequence, reference, ray_clu
     log = (out / "run.log").read_text()
     assert "bundle adjustment on a local Ray cluster" not in log  # the fixture's cluster was reused
     assert "bundle adjustment finished on" in log
-    assert "submap 1: 8 iterations" in log, "the workers' log lines belong in run.log"
+    assert "colmap_vggtgs.mapping.ba: submap 1" in log, "the workers' log lines belong in run.log"
 
 
 @needs_ray
