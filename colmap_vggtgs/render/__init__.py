@@ -2,8 +2,17 @@
 
 Entry point: :func:`render`. It projects Gaussians with our own projection (the
 OPENCV model with analytic calibration Jacobians: gsplat 1.5 gives no gradients for
-intrinsics or distortion) and rasterizes them with gsplat on CUDA tensors or with the
-PyTorch tile rasterizer elsewhere. Both backends follow gsplat's compositing rules.
+intrinsics or distortion) and rasterizes them with gsplat on CUDA tensors or with a CPU
+tile rasterizer elsewhere. Every backend follows gsplat's compositing rules.
+
+Rasterizer backends (``backend=``):
+
+* ``"gsplat"`` — gsplat's CUDA rasterizer (:mod:`.rasterize_gsplat`);
+* ``"torch"`` — the CPU rasterizer: the fused C++ extension :func:`.rasterize_cpp.rasterize_cpp`
+  for CPU tensors when it builds (``COLMAP_VGGTGS_CPU_EXT=0`` disables it), else its
+  pure-PyTorch twin :func:`.rasterize_torch.rasterize_torch`;
+* ``"torch-ops"`` — always the pure-PyTorch twin (any device);
+* ``"auto"`` — ``"gsplat"`` on CUDA tensors, else ``"torch"``.
 
 Projection implementations (``projection=``):
 
@@ -147,10 +156,12 @@ def render(gaussians: Gaussians, cam_from_world: torch.Tensor, calib: torch.Tens
         sh_degree: SH degree used for colours (0..3).
         background: [3] colour behind the Gaussians (None: black).
         near, far: depth range kept (metres).
-        backend: "auto" (gsplat on CUDA tensors, torch otherwise), "gsplat" or "torch".
+        backend: "auto" (gsplat on CUDA tensors, torch otherwise), "gsplat", "torch" (the C++
+            CPU rasterizer when available, else torch ops) or "torch-ops" (always torch ops);
+            see the module docstring.
         projection: see the module docstring.
-        tile_size: rasterizer tile edge in pixels (None: 16 for gsplat, 4 for torch). Radii are
-            opacity-aware, so the image does not depend on it.
+        tile_size: rasterizer tile edge in pixels (None: 16 for gsplat and the C++ rasterizer,
+            4 for torch ops). Radii are opacity-aware, so the image does not depend on it.
 
     Returns:
         :class:`RenderOutput`, differentiable w.r.t. every Gaussian tensor, cam_from_world
@@ -186,13 +197,21 @@ def render(gaussians: Gaussians, cam_from_world: torch.Tensor, calib: torch.Tens
 
         img, alpha = rasterize_gsplat(means2d, proj.conics, feats, opac, proj.radii, proj.depths,
                                       width, height, bg, tile_size=tile_size or 16)
-    elif use == "torch":
-        from .rasterize_torch import rasterize_torch
+    elif use in ("torch", "torch-ops"):
+        from .rasterize_cpp import cpu_extension_available
 
-        img, alpha = rasterize_torch(means2d, proj.conics, feats, opac, proj.radii, proj.depths,
-                                     width, height, bg, tile_size=tile_size or 4)
+        if use == "torch" and means.device.type == "cpu" and cpu_extension_available():
+            from .rasterize_cpp import rasterize_cpp
+
+            img, alpha = rasterize_cpp(means2d, proj.conics, feats, opac, proj.radii, proj.depths,
+                                       width, height, bg, tile_size=tile_size or 16)
+        else:
+            from .rasterize_torch import rasterize_torch
+
+            img, alpha = rasterize_torch(means2d, proj.conics, feats, opac, proj.radii,
+                                         proj.depths, width, height, bg, tile_size=tile_size or 4)
     else:
-        raise ValueError(f"unknown backend {backend!r} (auto, gsplat, torch)")
+        raise ValueError(f"unknown backend {backend!r} (auto, gsplat, torch, torch-ops)")
     depth = img[..., 3] / alpha.clamp_min(DEPTH_EPS)
     return RenderOutput(rgb=img[..., :3], depth=depth, alpha=alpha, means2d=means2d,
                         radii=proj.radii, visible=proj.visible)
