@@ -90,8 +90,10 @@ def _settings_from_args(args):
     from colmap_vggtgs.config import Settings
 
     s = Settings.from_preset(args.preset or "default")
+    config_keys: set = set()
     if args.config is not None:
         s = Settings.from_yaml(args.config, base=s if args.preset else None)
+        config_keys = _yaml_keys(args.config)
     ov: dict = {}
 
     def put(section: Optional[str], key: str, value) -> None:
@@ -129,8 +131,19 @@ def _settings_from_args(args):
 
         section, _, name = key.partition(".")
         ov.setdefault(section, {})[name] = yaml.safe_load(raw)
-    user_keys = {(sec, k) for sec, v in ov.items() if isinstance(v, dict) for k in v}
+    user_keys = {(sec, k) for sec, v in ov.items() if isinstance(v, dict) for k in v} | config_keys
     return s.merged(ov), user_keys
+
+
+def _yaml_keys(path) -> set:
+    """(section, key) pairs a --config file sets (they count as the user's, like --set)."""
+    import yaml
+
+    try:
+        data = yaml.safe_load(open(path)) or {}
+    except (OSError, yaml.YAMLError):
+        return set()  # Settings.from_yaml has already reported a broken file
+    return {(sec, k) for sec, v in data.items() if isinstance(v, dict) for k in v} if isinstance(data, dict) else set()
 
 
 def _setup_console_logging(verbose: bool) -> None:

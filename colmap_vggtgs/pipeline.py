@@ -70,8 +70,8 @@ def resolve_device(name: str):
     return torch.device(name)
 
 
-# CPU-appropriate settings applied by --device auto on a machine without a GPU,
-# for every key the user did not set explicitly.
+# CPU-appropriate settings applied when the run is on the CPU (--device cpu, or --device auto
+# on a machine without a GPU), for every key the user did not set explicitly.
 CPU_AUTO = {
     "input": {"max_size": 320},
     "ba": {"iterations": 160, "views_per_iter": 4, "init_stride": 4, "densify_from": 40, "densify_until": 120,
@@ -89,7 +89,7 @@ def adapt_settings_for_cpu(settings: Settings, user_keys: set[tuple[str, str]]) 
                 ov.setdefault(section, {})[k] = v
     if not ov:
         return settings
-    log.info("no GPU found: --device auto uses CPU settings %s (override any with --set or --config)",
+    log.info("running on the CPU: using CPU settings %s (override any with --set or --config)",
              ", ".join(f"{s}.{k}={v}" for s, d in ov.items() for k, v in d.items()))
     return settings.merged(ov)
 
@@ -147,7 +147,9 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
     try:
         device = resolve_device(settings.device)
         timer.cuda = device.type == "cuda"
-        if settings.device == "auto" and device.type == "cpu":
+        # --device auto without a GPU, or a CLI run with --device cpu (library callers who pass
+        # explicit settings with device "cpu" and no user_keys get exactly those settings)
+        if device.type == "cpu" and (settings.device == "auto" or user_keys is not None):
             settings = adapt_settings_for_cpu(settings, user_keys or set())
         if state.get("settings_hash") and resume:
             log.info("resuming the run in %s", out_dir)

@@ -47,3 +47,22 @@ def test_unknown_preset_and_bad_yaml(tmp_path):
     p.write_text("ba: [1, 2\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         Settings.from_yaml(p)
+
+
+def test_cpu_settings_fill_only_what_the_user_left_open(tmp_path):
+    """On the CPU the pipeline swaps in CPU-sized defaults, but never over a value the user set
+    with --set or in a --config file."""
+    from colmap_vggtgs.cli.main import _settings_from_args, build_parser
+    from colmap_vggtgs.pipeline import CPU_AUTO, adapt_settings_for_cpu
+
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("ba:\n  iterations: 77\n")
+    args = build_parser().parse_args(["reconstruct", "in", "out", "--config", str(cfg),
+                                      "--set", "tracking.iterations=12"])
+    settings, user_keys = _settings_from_args(args)
+    assert {("ba", "iterations"), ("tracking", "iterations")} <= user_keys
+    cpu = adapt_settings_for_cpu(settings, user_keys)
+    assert cpu.ba.iterations == 77 and cpu.tracking.iterations == 12
+    assert cpu.input.max_size == CPU_AUTO["input"]["max_size"]
+    assert cpu.ba.views_per_iter == CPU_AUTO["ba"]["views_per_iter"]
+    assert settings.input.max_size != CPU_AUTO["input"]["max_size"]  # the default is the GPU one
