@@ -89,6 +89,9 @@ def run(fn, inp, tile_size, dtype=None, **kw):
 @pytest.mark.parametrize("tile_size", [4, 16, 5])
 def test_binning_matches_tile_intersections(ext, tile_size):
     inp = make_inputs(seed=1)
+    # torch.sort's order of odd keys: -0 == +0 (ties keep the index order), NaN last
+    inp["depths"][:, 50:54] = torch.tensor([0.0, -0.0, float("nan"), 0.0], dtype=torch.float64)
+    inp["depths"][:, 60] = float("nan")
     ref = tile_intersections(inp["means2d"], inp["radii"], inp["depths"], inp["width"],
                              inp["height"], tile_size)
     got = ext.bin(inp["means2d"].contiguous(), inp["radii"].int().contiguous(),

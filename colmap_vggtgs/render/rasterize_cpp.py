@@ -12,11 +12,11 @@ them out).
 
 The extension is compiled on first use with :func:`torch.utils.cpp_extension.load`
 (needs ``g++`` and ``ninja``; plain ``-O3``, no ``-march=native``, so a cache shared by
-several machines of one architecture works on all of them) and cached by torch under ``$TORCH_EXTENSIONS_DIR`` (default
-``~/.cache/torch_extensions``); later imports only load it. :func:`cpu_extension_available`
-says whether it can be used: ``False`` (with one logged warning) when the build fails, and
-whenever the environment variable ``COLMAP_VGGTGS_CPU_EXT=0`` is set. OpenMP uses
-``torch.get_num_threads()`` threads.
+several machines of one architecture works on all of them) and cached by torch under
+``$TORCH_EXTENSIONS_DIR`` (default ``~/.cache/torch_extensions``); later imports only load
+it. :func:`cpu_extension_available` says whether it can be used: ``False`` (with one
+logged warning) when the build fails, and whenever the environment variable
+``COLMAP_VGGTGS_CPU_EXT=0`` is set. OpenMP uses ``torch.get_num_threads()`` threads.
 """
 
 from __future__ import annotations
@@ -112,20 +112,21 @@ class _RasterizeCpp(torch.autograd.Function):
         bins = ext.bin(m, radii.detach().to(torch.int32).contiguous(),
                        depths.detach().to(torch.float64).contiguous(), width, height, tile_size)
         flat_ids, tile_starts, tile_counts, gauss_starts = bins[:4]
-        img, alpha = ext.forward(m, con, f, o, bg, flat_ids, tile_starts, tile_counts,
-                                 gauss_starts, width, height, tile_size)
-        ctx.save_for_backward(m, con, f, o, bg, *bins)
+        img, alpha, splats = ext.forward(m, con, f, o, bg, flat_ids, tile_starts, tile_counts,
+                                         gauss_starts, width, height, tile_size)
+        # splats: the per-Gaussian data the compositing derived from means2d, conics and
+        # opacities (a byte tensor), so that the backward pass need not rebuild it.
+        ctx.save_for_backward(splats, f, bg, *bins)
         ctx.grid = (width, height, tile_size)
         return img, alpha
 
     @staticmethod
     def backward(ctx, g_img, g_alpha):
-        m, con, f, o, bg, flat_ids, tile_starts, tile_counts, gauss_starts, slot_of = \
-            ctx.saved_tensors
+        splats, f, bg, flat_ids, tile_starts, tile_counts, gauss_starts, slot_of = ctx.saved_tensors
         width, height, tile_size = ctx.grid
         g_img = g_img.to(f.dtype).contiguous()
         g_alpha = g_alpha.to(f.dtype).contiguous()
-        gm, gc, gf, go, gbg = _load().backward(m, con, f, o, bg, flat_ids, tile_starts, tile_counts,
+        gm, gc, gf, go, gbg = _load().backward(splats, f, bg, flat_ids, tile_starts, tile_counts,
                                                gauss_starts, slot_of, width, height, tile_size,
                                                g_img, g_alpha)
         return gm, gc, gf, go, gbg, None, None, None, None, None
@@ -181,6 +182,8 @@ def rasterize_cpp(means2d: torch.Tensor, conics: torch.Tensor, features: torch.T
     _check("radii", radii, (C, N, 2), None)
     _check("depths", depths, (C, N), None)
     _check("background", background, (C, D), dtype)
+    if not 1 <= int(tile_size) <= 256:
+        raise ValueError(f"tile_size must be in [1, 256], got {tile_size}")
     if opacities.dtype != dtype:
         raise ValueError(f"opacities must be {dtype} like features, got {opacities.dtype}")
     opacities = opacities.expand(C, N)

@@ -35,8 +35,10 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <limits>
 #include <memory>
+#include <type_traits>
 #include <vector>
 
 namespace {
@@ -55,10 +57,14 @@ constexpr double kSpanPad = 1e-6;
 constexpr double kMaxSigmaRelError = 1e-2;
 constexpr int kGradCols = 6;  // mean x, y, conic a, b, c, opacity (then D feature columns)
 
+constexpr int64_t kMaxTileSize = 256;  // pixels within a tile are indexed by uint16
+
 struct Grid {
   int64_t C, N, W, H, ts, TW, TH, TT;
   Grid(int64_t C_, int64_t N_, int64_t W_, int64_t H_, int64_t ts_)
       : C(C_), N(N_), W(W_), H(H_), ts(ts_) {
+    TORCH_CHECK(ts >= 1 && ts <= kMaxTileSize, "tile_size must be in [1, 256], got ", ts);
+    TORCH_CHECK(W >= 0 && H >= 0, "image size must be non-negative, got ", W, " x ", H);
     TW = (W + ts - 1) / ts;
     TH = (H + ts - 1) / ts;
     TT = TW * TH;
@@ -103,16 +109,42 @@ struct Rect {
   int32_t x0, x1, y0, y1;  // tiles [x0, x1) x [y0, y1)
 };
 
-struct DepthKey {
-  double depth;  // NaN replaced by +inf, with nan = 1 (torch.sort puts NaN last)
-  int32_t nan;
-  int32_t n;  // Gaussian index in its view: ties keep the index order (a stable sort)
-  bool operator<(const DepthKey& o) const {
-    if (depth != o.depth) return depth < o.depth;
-    if (nan != o.nan) return nan < o.nan;
-    return n < o.n;
+// Order-preserving unsigned key of a depth: torch.sort's order (-0 == +0, NaN last).
+inline uint64_t depth_key(double d) {
+  if (std::isnan(d)) return ~uint64_t(0);
+  if (d == 0) d = 0.0;  // -0 -> +0
+  uint64_t u;
+  std::memcpy(&u, &d, sizeof u);
+  return (u >> 63) ? ~u : (u | (uint64_t(1) << 63));
+}
+
+// Indices 0..n-1 sorted by key, ties in index order (LSD radix sort: stable), as torch's
+// stable sort. Passes whose digit is the same for every key are skipped.
+void stable_sort_by_key(const std::vector<uint64_t>& key, std::vector<int32_t>& idx) {
+  const size_t n = key.size();
+  constexpr int kBits = 11, kBuckets = 1 << kBits, kPasses = (64 + kBits - 1) / kBits;
+  std::vector<uint32_t> hist(size_t(kPasses) * kBuckets, 0);
+  for (size_t i = 0; i < n; ++i)
+    for (int q = 0; q < kPasses; ++q) ++hist[q * kBuckets + ((key[i] >> (q * kBits)) & (kBuckets - 1))];
+  idx.resize(n);
+  for (size_t i = 0; i < n; ++i) idx[i] = int32_t(i);
+  std::vector<int32_t> tmp(n);
+  for (int q = 0; q < kPasses; ++q) {
+    uint32_t* h = hist.data() + q * kBuckets;
+    if (n == 0 || h[(key[0] >> (q * kBits)) & (kBuckets - 1)] == n) continue;  // one bucket
+    uint32_t sum = 0;
+    for (int b = 0; b < kBuckets; ++b) {
+      const uint32_t c = h[b];
+      h[b] = sum;
+      sum += c;
+    }
+    for (size_t i = 0; i < n; ++i) {
+      const int32_t j = idx[i];
+      tmp[h[(key[j] >> (q * kBits)) & (kBuckets - 1)]++] = j;
+    }
+    idx.swap(tmp);
   }
-};
+}
 
 template <typename scalar_t>
 std::vector<torch::Tensor> bin_impl(const torch::Tensor& means2d, const torch::Tensor& radii,
@@ -165,19 +197,17 @@ std::vector<torch::Tensor> bin_impl(const torch::Tensor& means2d, const torch::T
   // Each view sorts its Gaussians by (depth, index) once and appends them to their tiles.
 #pragma omp parallel for schedule(dynamic, 1) num_threads(nt)
   for (int64_t c = 0; c < g.C; ++c) {
-    std::vector<DepthKey> keys;
-    keys.reserve(g.N);
-    for (int64_t n = 0; n < g.N; ++n) {
-      const int64_t k = c * g.N + n;
-      if (gs[k + 1] == gs[k]) continue;
-      const bool nan = std::isnan(d[k]);
-      keys.push_back(DepthKey{nan ? std::numeric_limits<double>::infinity() : d[k],
-                              int32_t(nan), int32_t(n)});
-    }
-    std::sort(keys.begin(), keys.end());
+    std::vector<int32_t> members;  // Gaussians of this view that touch a tile
+    members.reserve(g.N);
+    for (int64_t n = 0; n < g.N; ++n)
+      if (gs[c * g.N + n + 1] > gs[c * g.N + n]) members.push_back(int32_t(n));
+    std::vector<uint64_t> keys(members.size());
+    for (size_t i = 0; i < members.size(); ++i) keys[i] = depth_key(d[c * g.N + members[i]]);
+    std::vector<int32_t> order;
+    stable_sort_by_key(keys, order);
     std::vector<int64_t> cursor(ts + c * g.TT, ts + (c + 1) * g.TT);
-    for (const DepthKey& key : keys) {
-      const int64_t k = c * g.N + key.n;
+    for (const int32_t i : order) {
+      const int64_t k = c * g.N + members[i];
       const Rect& q = rects[k];
       int64_t slot = gs[k];
       for (int64_t ty = q.y0; ty < q.y1; ++ty)
@@ -238,16 +268,22 @@ Splat<scalar_t> make_splat(const scalar_t* m, const scalar_t* con, scalar_t o) {
   return s;
 }
 
+// The Splats of every Gaussian that touches a tile, as a byte tensor [G * sizeof(Splat)]
+// (the forward pass hands it to the backward pass).
 template <typename scalar_t>
-std::vector<Splat<scalar_t>> make_splats(const scalar_t* means, const scalar_t* conics,
-                                         const scalar_t* opac, const int64_t* gauss_starts,
-                                         int64_t G, int nt) {
-  std::vector<Splat<scalar_t>> splats(G);
-#pragma omp parallel for schedule(static) num_threads(nt)
+torch::Tensor make_splats(const torch::Tensor& means2d, const torch::Tensor& conics,
+                          const torch::Tensor& opac, const int64_t* gauss_starts, int64_t G) {
+  torch::Tensor blob = torch::empty({G * int64_t(sizeof(Splat<scalar_t>))},
+                                    torch::TensorOptions().dtype(torch::kUInt8));
+  auto* splats = reinterpret_cast<Splat<scalar_t>*>(blob.data_ptr<uint8_t>());
+  const scalar_t* means = means2d.data_ptr<scalar_t>();
+  const scalar_t* con = conics.data_ptr<scalar_t>();
+  const scalar_t* op = opac.data_ptr<scalar_t>();
+#pragma omp parallel for schedule(static) num_threads(threads())
   for (int64_t k = 0; k < G; ++k)
     if (gauss_starts[k + 1] > gauss_starts[k])
-      splats[k] = make_splat(means + 2 * k, conics + 3 * k, opac[k]);
-  return splats;
+      splats[k] = make_splat(means + 2 * k, con + 3 * k, op[k]);
+  return blob;
 }
 
 // floor(v) clamped to [lo, hi] (lo >= -1; NaN -> lo).
@@ -320,11 +356,11 @@ inline void prefetch_splat(const Splat<scalar_t>* s) {
   __builtin_prefetch(reinterpret_cast<const char*>(s) + sizeof(Splat<scalar_t>) - 1);
 }
 
-// Front to back over one tile's Gaussians: on_pair(k, p, alpha, vis, T_before) for every
-// contribution. T [npix] starts at 1 and ends as each pixel's final transmittance; done
+// Front to back over one tile's Gaussians: on_pair(k, p, px, py, alpha, vis, T_before) for
+// every contribution (p = pixel within the tile). T [npix] starts at 1 and ends as each pixel's final transmittance; done
 // [npix] marks pixels that stopped (or take no part); active counts the others.
 template <typename scalar_t, typename OnPair>
-inline void composite_tile(const TileBox& tb, const std::vector<Splat<scalar_t>>& splats,
+inline void composite_tile(const TileBox& tb, const Splat<scalar_t>* splats,
                            const int64_t* ids, int64_t K, const scalar_t* feats, int64_t D,
                            std::vector<scalar_t>& T,
                            std::vector<uint8_t>& done, int64_t active, OnPair&& on_pair) {
@@ -335,7 +371,7 @@ inline void composite_tile(const TileBox& tb, const std::vector<Splat<scalar_t>>
   for (int64_t k = 0; k < K && active > 0; ++k) {
     // The tile's Gaussians are scattered in memory (depth order): fetch ahead.
     if (k + kPrefetch < K) {
-      prefetch_splat(splats.data() + ids[k + kPrefetch]);
+      prefetch_splat(splats + ids[k + kPrefetch]);
       __builtin_prefetch(feats + ids[k + kPrefetch] * D);
     }
     const Splat<scalar_t>& s = splats[ids[k]];
@@ -354,7 +390,7 @@ inline void composite_tile(const TileBox& tb, const std::vector<Splat<scalar_t>>
           --active;
           continue;
         }
-        on_pair(k, p, alpha, vis, Tp[p]);
+        on_pair(k, p, px, py, alpha, vis, Tp[p]);
         Tp[p] = next_T;
       }
     });
@@ -362,12 +398,19 @@ inline void composite_tile(const TileBox& tb, const std::vector<Splat<scalar_t>>
 }
 
 template <typename scalar_t>
-void forward_impl(const torch::Tensor& means2d, const torch::Tensor& conics,
-                  const torch::Tensor& feats, const torch::Tensor& opac, const torch::Tensor& bg,
-                  const torch::Tensor& flat_ids, const torch::Tensor& tile_starts,
-                  const torch::Tensor& tile_counts, const torch::Tensor& gauss_starts,
+struct Event {
+  uint16_t lx, ly;         // pixel within the tile
+  scalar_t alpha, vis, T;  // alpha, exp(-sigma), transmittance before this Gaussian
+};
+
+// Kernels take the feature count as a template argument when it is small and common (the
+// renderer's D = 4: loops unroll, sums stay in registers); DC = 0 reads it at run time.
+template <typename scalar_t, int DC>
+void forward_impl(const Splat<scalar_t>* splats, const torch::Tensor& feats,
+                  const torch::Tensor& bg, const torch::Tensor& flat_ids,
+                  const torch::Tensor& tile_starts, const torch::Tensor& tile_counts,
                   const Grid& g, torch::Tensor& img, torch::Tensor& alpha_out) {
-  const int64_t D = feats.size(2);
+  const int64_t D = DC > 0 ? DC : feats.size(2);
   const scalar_t* fp = feats.data_ptr<scalar_t>();
   const scalar_t* bp = bg.data_ptr<scalar_t>();
   const int64_t* fid = flat_ids.data_ptr<int64_t>();
@@ -377,16 +420,13 @@ void forward_impl(const torch::Tensor& means2d, const torch::Tensor& conics,
   scalar_t* aout = alpha_out.data_ptr<scalar_t>();
   const int64_t n_tiles = g.C * g.TT;
   const int nt = threads();
-  const std::vector<Splat<scalar_t>> splats =
-      make_splats(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(),
-                  opac.data_ptr<scalar_t>(), gauss_starts.data_ptr<int64_t>(), g.C * g.N, nt);
   const std::vector<int64_t> order = tile_order(tc, n_tiles);
 
 #pragma omp parallel num_threads(nt)
   {
     std::vector<scalar_t> T;
     std::vector<uint8_t> done;
-    std::vector<double> acc;
+    std::vector<scalar_t> acc;  // colour sums (in the input precision, as the torch twin)
 #pragma omp for schedule(dynamic, 1)
     for (int64_t i = 0; i < n_tiles; ++i) {
       const int64_t t = order[i];
@@ -394,42 +434,36 @@ void forward_impl(const torch::Tensor& means2d, const torch::Tensor& conics,
       const int64_t* ids = fid + ts[t];
       T.assign(tb.npix, 1);
       done.assign(tb.npix, 0);
-      acc.assign(tb.npix * D, 0.0);
-      double* ap = acc.data();
+      acc.assign(tb.npix * D, 0);
+      scalar_t* ap = acc.data();
       composite_tile(tb, splats, ids, tc[t], fp, D, T, done, tb.npix,
-                     [&](int64_t k, int64_t p, scalar_t alpha, scalar_t, scalar_t Tk) {
-                       const double w = static_cast<double>(alpha) * static_cast<double>(Tk);
+                     [&](int64_t k, int64_t p, int64_t, int64_t, scalar_t alpha, scalar_t,
+                         scalar_t Tk) {
+                       const scalar_t w = alpha * Tk;
                        const scalar_t* f = fp + ids[k] * D;
-                       for (int64_t j = 0; j < D; ++j)
-                         ap[p * D + j] += w * static_cast<double>(f[j]);
+                       scalar_t* a = ap + p * D;
+                       for (int64_t j = 0; j < D; ++j) a[j] += w * f[j];
                      });
       const scalar_t* bgc = bp + tb.c * D;
       for (int64_t p = 0; p < tb.npix; ++p) {
         const int64_t pix = (tb.c * g.H + tb.Y0 + p / tb.tw) * g.W + tb.X0 + p % tb.tw;
-        const double Tf = static_cast<double>(T[p]);
-        for (int64_t j = 0; j < D; ++j)
-          out[pix * D + j] = static_cast<scalar_t>(ap[p * D + j] + Tf * static_cast<double>(bgc[j]));
+        for (int64_t j = 0; j < D; ++j) out[pix * D + j] = ap[p * D + j] + T[p] * bgc[j];
         aout[pix] = 1 - T[p];
       }
     }
   }
 }
 
-template <typename scalar_t>
-struct Event {
-  int32_t p;               // pixel within the tile
-  scalar_t alpha, vis, T;  // alpha, exp(-sigma), transmittance before this Gaussian
-};
-
-template <typename scalar_t>
-void backward_impl(const torch::Tensor& means2d, const torch::Tensor& conics,
-                   const torch::Tensor& feats, const torch::Tensor& opac, const torch::Tensor& bg,
-                   const torch::Tensor& flat_ids, const torch::Tensor& tile_starts,
+template <typename scalar_t, int DC>
+void backward_impl(const Splat<scalar_t>* splats, const torch::Tensor& feats,
+                   const torch::Tensor& bg, const torch::Tensor& flat_ids,
+                   const torch::Tensor& tile_starts,
                    const torch::Tensor& tile_counts, const torch::Tensor& gauss_starts,
                    const torch::Tensor& slot_of, const Grid& g, const torch::Tensor& g_img,
-                   const torch::Tensor& g_alpha, torch::Tensor& g_means, torch::Tensor& g_conics,
-                   torch::Tensor& g_feats, torch::Tensor& g_opac, torch::Tensor& g_bg) {
-  const int64_t D = feats.size(2);
+                   const torch::Tensor& g_alpha, torch::Tensor& g_means,
+                   torch::Tensor& g_conics, torch::Tensor& g_feats, torch::Tensor& g_opac,
+                   torch::Tensor& g_bg) {
+  const int64_t D = DC > 0 ? DC : feats.size(2);
   const int64_t cols = kGradCols + D;
   const scalar_t* fp = feats.data_ptr<scalar_t>();
   const scalar_t* bp = bg.data_ptr<scalar_t>();
@@ -443,9 +477,6 @@ void backward_impl(const torch::Tensor& means2d, const torch::Tensor& conics,
   const int64_t n_tiles = g.C * g.TT;
   const int64_t M = flat_ids.size(0);
   const int nt = threads();
-  const std::vector<Splat<scalar_t>> splats =
-      make_splats(means2d.data_ptr<scalar_t>(), conics.data_ptr<scalar_t>(),
-                  opac.data_ptr<scalar_t>(), gs, g.C * g.N, nt);
   // Every row is written once by its tile: no initialisation needed.
   std::unique_ptr<double[]> pair_grad(new double[static_cast<size_t>(M) * cols]);
   std::vector<double> tile_bg(static_cast<size_t>(n_tiles) * D, 0.0);
@@ -459,8 +490,10 @@ void backward_impl(const torch::Tensor& means2d, const torch::Tensor& conics,
     std::vector<int64_t> ev_begin;
     std::vector<scalar_t> T;
     std::vector<uint8_t> done;
-    std::vector<double> gout, S, tail;
-    std::vector<double> sum(cols);
+    // gout: upstream gradient per tile pixel; R = S - g_alpha T_final, where
+    // S = sum over the pixel's later contributors of w f.g + T_final bg.g.
+    std::vector<double> gout, R;
+    std::vector<double> fsum_heap(DC > 0 ? 0 : D);
 #pragma omp for schedule(dynamic, 1)
     for (int64_t i = 0; i < n_tiles; ++i) {
       const int64_t t = order[i];
@@ -469,13 +502,11 @@ void backward_impl(const torch::Tensor& means2d, const torch::Tensor& conics,
       const int64_t* ids = fid + ts[t];
       const scalar_t* bgc = bp + tb.c * D;
       double* gbg = tile_bg.data() + t * D;
-      T.assign(tb.npix, 1);
-      done.assign(tb.npix, 0);
       gout.resize(tb.npix * D);
-      S.resize(tb.npix);
-      tail.resize(tb.npix);
-      // Pixels without upstream gradient take no part (as if already stopped).
-      int64_t active = 0;
+      R.resize(tb.npix);
+      T.resize(tb.npix);
+      done.resize(tb.npix);
+      int64_t active = 0;  // pixels with upstream gradient (the others are marked done)
       for (int64_t p = 0; p < tb.npix; ++p) {
         const int64_t pix = (tb.c * g.H + tb.Y0 + p / tb.tw) * g.W + tb.X0 + p % tb.tw;
         bool any = ga[pix] != 0;
@@ -486,13 +517,25 @@ void backward_impl(const torch::Tensor& means2d, const torch::Tensor& conics,
         done[p] = !any;
         active += any;
       }
+      if (active == 0) {
+        // No upstream gradient in this tile: every pair's gradient is zero.
+        for (int64_t k = 0; k < K; ++k) {
+          double* row = pair_grad.get() + so[ts[t] + k] * cols;
+          for (int64_t j = 0; j < cols; ++j) row[j] = 0;
+        }
+        continue;
+      }
       // Front to back: replay the forward decisions, record the contributions by Gaussian.
+      std::fill(T.begin(), T.end(), scalar_t(1));
       events.clear();
       ev_begin.assign(K + 1, -1);
       composite_tile(tb, splats, ids, K, fp, D, T, done, active,
-                     [&](int64_t k, int64_t p, scalar_t alpha, scalar_t vis, scalar_t Tk) {
+                     [&](int64_t k, int64_t, int64_t px, int64_t py, scalar_t alpha,
+                         scalar_t vis, scalar_t Tk) {
                        if (ev_begin[k] < 0) ev_begin[k] = static_cast<int64_t>(events.size());
-                       events.push_back(Event<scalar_t>{static_cast<int32_t>(p), alpha, vis, Tk});
+                       events.push_back(Event<scalar_t>{static_cast<uint16_t>(px - tb.X0),
+                                                        static_cast<uint16_t>(py - tb.Y0), alpha,
+                                                        vis, Tk});
                      });
       ev_begin[K] = static_cast<int64_t>(events.size());
       for (int64_t k = K - 1; k >= 0; --k)
@@ -505,45 +548,59 @@ void backward_impl(const torch::Tensor& means2d, const torch::Tensor& conics,
           gbg[j] += Tf * gout[p * D + j];
         }
         const int64_t pix = (tb.c * g.H + tb.Y0 + p / tb.tw) * g.W + tb.X0 + p % tb.tw;
-        S[p] = Tf * bg_g;
-        tail[p] = static_cast<double>(ga[pix]) * Tf;
+        R[p] = Tf * bg_g - static_cast<double>(ga[pix]) * Tf;
       }
-      // Back to front: S[p] = sum over the pixel's later contributors of w f.g + T_final bg.g.
+      // Back to front over the events, one Gaussian at a time:
+      // dL/dalpha_k = T_k f_k.g - (S_k - g_alpha T_final) / (1 - alpha_k).
+      double* Rp = R.data();
+      const double* gop = gout.data();
       for (int64_t k = K - 1; k >= 0; --k) {
-        std::fill(sum.begin(), sum.end(), 0.0);
         const Splat<scalar_t>& s = splats[ids[k]];
         const scalar_t* f = fp + ids[k] * D;
+        double fd[DC > 0 ? DC : 1];
+        double fsum_local[DC > 0 ? DC : 1];
+        double* fsum = DC > 0 ? fsum_local : fsum_heap.data();
+        for (int64_t j = 0; j < D; ++j) fsum[j] = 0;
+        if (DC > 0)
+          for (int64_t j = 0; j < D; ++j) fd[j] = static_cast<double>(f[j]);
+        double g_mx = 0, g_my = 0, g_a = 0, g_b = 0, g_c = 0, g_o = 0;
         const double a = s.a, b = s.b, c = s.c;
         for (int64_t e = ev_begin[k + 1] - 1; e >= ev_begin[k]; --e) {
           const Event<scalar_t>& ev = events[e];
-          const int64_t p = ev.p;
-          const double* gp = gout.data() + p * D;
+          const int64_t p = int64_t(ev.ly) * tb.tw + ev.lx;
+          const double* gp = gop + p * D;
           const double alpha = static_cast<double>(ev.alpha);
           const double Tk = static_cast<double>(ev.T);
           const double w = alpha * Tk;
           double fg = 0;
           for (int64_t j = 0; j < D; ++j) {
-            fg += static_cast<double>(f[j]) * gp[j];
-            sum[kGradCols + j] += w * gp[j];
+            fg += (DC > 0 ? fd[j] : static_cast<double>(f[j])) * gp[j];
+            fsum[j] += w * gp[j];
           }
           if (ev.alpha < a_max) {
-            const double d_alpha = Tk * fg - (S[p] - tail[p]) / (1 - alpha);
+            const double d_alpha = Tk * fg - Rp[p] / (1 - alpha);
             const double d_sigma = -alpha * d_alpha;
-            const scalar_t fx = static_cast<scalar_t>(tb.X0 + p % tb.tw) + half;
-            const scalar_t fy = static_cast<scalar_t>(tb.Y0 + p / tb.tw) + half;
-            const double dx = static_cast<double>(s.mx - fx);
-            const double dy = static_cast<double>(s.my - fy);
-            sum[0] += d_sigma * (a * dx + b * dy);
-            sum[1] += d_sigma * (c * dy + b * dx);
-            sum[2] += 0.5 * d_sigma * dx * dx;
-            sum[3] += d_sigma * dx * dy;
-            sum[4] += 0.5 * d_sigma * dy * dy;
-            sum[5] += d_alpha * static_cast<double>(ev.vis);
+            const double dx = static_cast<double>(
+                s.mx - (static_cast<scalar_t>(tb.X0 + ev.lx) + half));
+            const double dy = static_cast<double>(
+                s.my - (static_cast<scalar_t>(tb.Y0 + ev.ly) + half));
+            g_mx += d_sigma * (a * dx + b * dy);
+            g_my += d_sigma * (c * dy + b * dx);
+            g_a += d_sigma * dx * dx;
+            g_b += d_sigma * dx * dy;
+            g_c += d_sigma * dy * dy;
+            g_o += d_alpha * static_cast<double>(ev.vis);
           }
-          S[p] += w * fg;
+          Rp[p] += w * fg;
         }
         double* row = pair_grad.get() + so[ts[t] + k] * cols;
-        for (int64_t j = 0; j < cols; ++j) row[j] = sum[j];
+        row[0] = g_mx;
+        row[1] = g_my;
+        row[2] = 0.5 * g_a;
+        row[3] = g_b;
+        row[4] = 0.5 * g_c;
+        row[5] = g_o;
+        for (int64_t j = 0; j < D; ++j) row[kGradCols + j] = fsum[j];
       }
     }
 
@@ -553,6 +610,7 @@ void backward_impl(const torch::Tensor& means2d, const torch::Tensor& conics,
     scalar_t* gc = g_conics.data_ptr<scalar_t>();
     scalar_t* gf = g_feats.data_ptr<scalar_t>();
     scalar_t* go = g_opac.data_ptr<scalar_t>();
+    std::vector<double> sum(cols);
 #pragma omp for schedule(static)
     for (int64_t k = 0; k < G; ++k) {
       std::fill(sum.begin(), sum.end(), 0.0);
@@ -577,6 +635,17 @@ void backward_impl(const torch::Tensor& means2d, const torch::Tensor& conics,
     }
 }
 
+// Calls f(std::integral_constant<int, DC>) with DC = D for the common feature counts, else 0.
+template <typename F>
+void dispatch_features(int64_t D, F&& f) {
+  switch (D) {
+    case 1: f(std::integral_constant<int, 1>()); break;
+    case 3: f(std::integral_constant<int, 3>()); break;
+    case 4: f(std::integral_constant<int, 4>()); break;
+    default: f(std::integral_constant<int, 0>()); break;
+  }
+}
+
 void check_inputs(const torch::Tensor& means2d, const torch::Tensor& conics,
                   const torch::Tensor& feats, const torch::Tensor& opac, const torch::Tensor& bg) {
   TORCH_CHECK(means2d.dim() == 3 && means2d.size(2) == 2, "means2d must be [C, N, 2]");
@@ -593,6 +662,18 @@ void check_inputs(const torch::Tensor& means2d, const torch::Tensor& conics,
   }
 }
 
+void check_bins(const Grid& g, const torch::Tensor& flat_ids, const torch::Tensor& tile_starts,
+                const torch::Tensor& tile_counts, const torch::Tensor& gauss_starts,
+                const torch::Tensor& slot_of) {
+  for (const torch::Tensor* t : {&flat_ids, &tile_starts, &tile_counts, &gauss_starts, &slot_of})
+    TORCH_CHECK(t->scalar_type() == torch::kInt64 && t->is_contiguous() && t->dim() == 1,
+                "binning tensors must be contiguous int64 vectors (from bin())");
+  TORCH_CHECK(tile_counts.numel() == g.C * g.TT && tile_starts.numel() == g.C * g.TT,
+              "tile_counts do not match the tile grid");
+  TORCH_CHECK(gauss_starts.numel() == g.C * g.N + 1, "gauss_starts do not match the Gaussians");
+  TORCH_CHECK(slot_of.numel() == flat_ids.numel(), "slot_of does not match flat_ids");
+}
+
 }  // namespace
 
 std::vector<torch::Tensor> bin(torch::Tensor means2d, torch::Tensor radii, torch::Tensor depths,
@@ -606,7 +687,6 @@ std::vector<torch::Tensor> bin(torch::Tensor means2d, torch::Tensor radii, torch
   TORCH_CHECK(depths.sizes() == torch::IntArrayRef({C, N}) &&
                   depths.scalar_type() == torch::kFloat64 && depths.is_contiguous(),
               "depths must be contiguous float64 [C, N]");
-  TORCH_CHECK(tile_size > 0 && width >= 0 && height >= 0, "bad image or tile size");
   TORCH_CHECK(N < std::numeric_limits<int32_t>::max(), "too many Gaussians per view");
   const Grid g(C, N, width, height, tile_size);
   std::vector<torch::Tensor> res;
@@ -623,42 +703,57 @@ std::vector<torch::Tensor> forward(torch::Tensor means2d, torch::Tensor conics,
   check_inputs(means2d, conics, feats, opac, bg);
   const int64_t C = means2d.size(0), N = means2d.size(1), D = feats.size(2);
   const Grid g(C, N, width, height, tile_size);
-  TORCH_CHECK(tile_counts.numel() == g.C * g.TT, "tile_counts do not match the tile grid");
-  TORCH_CHECK(gauss_starts.numel() == C * N + 1, "gauss_starts do not match the Gaussians");
+  check_bins(g, flat_ids, tile_starts, tile_counts, gauss_starts, flat_ids);
   torch::Tensor img = torch::empty({C, height, width, D}, feats.options());
   torch::Tensor alpha = torch::empty({C, height, width}, feats.options());
+  torch::Tensor splats;
   AT_DISPATCH_FLOATING_TYPES(feats.scalar_type(), "rasterize_cpu_forward", [&] {
-    forward_impl<scalar_t>(means2d, conics, feats, opac, bg, flat_ids, tile_starts, tile_counts,
-                           gauss_starts, g, img, alpha);
+    splats = make_splats<scalar_t>(means2d, conics, opac, gauss_starts.data_ptr<int64_t>(), C * N);
+    dispatch_features(D, [&](auto dc) {
+      forward_impl<scalar_t, decltype(dc)::value>(
+          reinterpret_cast<const Splat<scalar_t>*>(splats.data_ptr<uint8_t>()), feats, bg,
+          flat_ids, tile_starts, tile_counts, g, img, alpha);
+    });
   });
-  return {img, alpha};
+  return {img, alpha, splats};
 }
 
-std::vector<torch::Tensor> backward(torch::Tensor means2d, torch::Tensor conics,
-                                    torch::Tensor feats, torch::Tensor opac, torch::Tensor bg,
+std::vector<torch::Tensor> backward(torch::Tensor splats, torch::Tensor feats, torch::Tensor bg,
                                     torch::Tensor flat_ids, torch::Tensor tile_starts,
                                     torch::Tensor tile_counts, torch::Tensor gauss_starts,
                                     torch::Tensor slot_of, int64_t width, int64_t height,
                                     int64_t tile_size, torch::Tensor g_img,
                                     torch::Tensor g_alpha) {
-  check_inputs(means2d, conics, feats, opac, bg);
-  const int64_t C = means2d.size(0), N = means2d.size(1), D = feats.size(2);
+  TORCH_CHECK(feats.dim() == 3 && feats.device().is_cpu() && feats.is_contiguous(),
+              "features must be contiguous CPU [C, N, D]");
+  const int64_t C = feats.size(0), N = feats.size(1), D = feats.size(2);
+  TORCH_CHECK(bg.sizes() == torch::IntArrayRef({C, D}) && bg.is_contiguous() &&
+                  bg.scalar_type() == feats.scalar_type(),
+              "background must be contiguous [C, D] of the features' dtype");
   const Grid g(C, N, width, height, tile_size);
+  check_bins(g, flat_ids, tile_starts, tile_counts, gauss_starts, slot_of);
   TORCH_CHECK(g_img.sizes() == torch::IntArrayRef({C, height, width, D}) &&
                   g_img.is_contiguous() && g_img.scalar_type() == feats.scalar_type(),
               "grad of the image must be contiguous [C, H, W, D] of the input dtype");
   TORCH_CHECK(g_alpha.sizes() == torch::IntArrayRef({C, height, width}) &&
                   g_alpha.is_contiguous() && g_alpha.scalar_type() == feats.scalar_type(),
               "grad of alpha must be contiguous [C, H, W] of the input dtype");
-  torch::Tensor g_means = torch::empty_like(means2d);
-  torch::Tensor g_conics = torch::empty_like(conics);
+  auto opt = feats.options();
+  torch::Tensor g_means = torch::empty({C, N, 2}, opt);
+  torch::Tensor g_conics = torch::empty({C, N, 3}, opt);
   torch::Tensor g_feats = torch::empty_like(feats);
-  torch::Tensor g_opac = torch::empty_like(opac);
+  torch::Tensor g_opac = torch::empty({C, N}, opt);
   torch::Tensor g_bg = torch::empty_like(bg);
   AT_DISPATCH_FLOATING_TYPES(feats.scalar_type(), "rasterize_cpu_backward", [&] {
-    backward_impl<scalar_t>(means2d, conics, feats, opac, bg, flat_ids, tile_starts, tile_counts,
-                            gauss_starts, slot_of, g, g_img, g_alpha, g_means, g_conics, g_feats,
-                            g_opac, g_bg);
+    TORCH_CHECK(splats.scalar_type() == torch::kUInt8 && splats.is_contiguous() &&
+                    splats.numel() == C * N * int64_t(sizeof(Splat<scalar_t>)),
+                "splats must be the forward pass's byte tensor for these inputs");
+    dispatch_features(D, [&](auto dc) {
+      backward_impl<scalar_t, decltype(dc)::value>(
+          reinterpret_cast<const Splat<scalar_t>*>(splats.data_ptr<uint8_t>()), feats, bg,
+          flat_ids, tile_starts, tile_counts, gauss_starts, slot_of, g, g_img, g_alpha,
+          g_means, g_conics, g_feats, g_opac, g_bg);
+    });
   });
   return {g_means, g_conics, g_feats, g_opac, g_bg};
 }
@@ -666,6 +761,7 @@ std::vector<torch::Tensor> backward(torch::Tensor means2d, torch::Tensor conics,
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "Fused CPU tile rasterizer (gsplat's compositing rules), forward and backward";
   m.def("bin", &bin, "Gaussian-tile pairs sorted by (view, tile, depth, index)");
-  m.def("forward", &forward, "Composite image [C,H,W,D] and alpha [C,H,W]");
+  m.def("forward", &forward,
+        "Composite image [C,H,W,D] and alpha [C,H,W] (and the per-Gaussian data for backward)");
   m.def("backward", &backward, "Gradients for means2d, conics, features, opacities, background");
 }
