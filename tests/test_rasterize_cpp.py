@@ -130,11 +130,11 @@ def test_float64_matches_torch_twin(ext, seed, tile_size):
 def test_clamped_alpha_gets_no_alpha_gradient(ext):
     """One Gaussian at a pixel centre with opacity 1: alpha is clamped to 0.999 there."""
     inp = make_inputs(seed=0, C=1, N=1)
-    inp.update(means2d=torch.tensor([[[3.0, 2.0]]], dtype=torch.float64),
-               conics=torch.tensor([[[400.0, 0.0, 400.0]]], dtype=torch.float64),
-               opacities=torch.ones(1, 1, dtype=torch.float64),
-               radii=torch.ones(1, 1, 2, dtype=torch.int32), depths=torch.ones(1, 1,
-                                                                                dtype=torch.float64))
+    f64 = dict(dtype=torch.float64)
+    inp.update(means2d=torch.tensor([[[3.0, 2.0]]], **f64),
+               conics=torch.tensor([[[400.0, 0.0, 400.0]]], **f64),
+               opacities=torch.ones(1, 1, **f64), radii=torch.ones(1, 1, 2, dtype=torch.int32),
+               depths=torch.ones(1, 1, **f64))
     img, alpha, grads = run(rc.rasterize_cpp, inp, 4)
     assert alpha[0, 2, 3] == pytest.approx(0.999, abs=1e-15)
     assert alpha.sum() == pytest.approx(0.999, abs=1e-12)  # the neighbours are skipped
@@ -203,7 +203,8 @@ def test_edge_cases(ext):
                               inp["depths"], inp["width"], inp["height"])
     img.sum().backward()
     assert op.grad.shape == op.shape and op.grad.abs().sum() > 0
-    with pytest.raises(ValueError, match=r"conics must have shape \(1, 240, 3\), got \(1, 240, 2\)"):
+    shape_msg = r"conics must have shape \(1, 240, 3\), got \(1, 240, 2\)"
+    with pytest.raises(ValueError, match=shape_msg):
         rc.rasterize_cpp(inp["means2d"], inp["conics"][..., :2], inp["features"],
                          inp["opacities"], inp["radii"], inp["depths"], 53, 29)
     with pytest.raises(ValueError, match="float64"):
@@ -237,7 +238,8 @@ def test_render_uses_the_extension_and_matches_torch_ops(ext, monkeypatch):
         out = render(gs, T, calib, cam.width, cam.height, backend=backend,
                      background=torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64))
         (out.rgb.sum() + out.alpha.sum()).backward()
-        outs[backend] = (out.rgb.detach(), out.alpha.detach(), gs.means.grad, gs.opacity_logits.grad)
+        outs[backend] = (out.rgb.detach(), out.alpha.detach(), gs.means.grad,
+                         gs.opacity_logits.grad)
     assert len(calls) == 1  # "torch" went through the extension, "torch-ops" did not
     assert outs["torch"][1].mean() > 0.2
     # tile sizes differ (16 and 4) but radii are opacity-aware: the same image

@@ -160,8 +160,9 @@ def render(gaussians: Gaussians, cam_from_world: torch.Tensor, calib: torch.Tens
             CPU rasterizer when available, else torch ops) or "torch-ops" (always torch ops);
             see the module docstring.
         projection: see the module docstring.
-        tile_size: rasterizer tile edge in pixels (None: 16 for gsplat and the C++ rasterizer,
-            4 for torch ops). Radii are opacity-aware, so the image does not depend on it.
+        tile_size: rasterizer tile edge in pixels (None: 16 for gsplat, 32 for the C++ CPU
+            rasterizer, 4 for torch ops: the fastest for each). Radii are opacity-aware, so the
+            image does not depend on it.
 
     Returns:
         :class:`RenderOutput`, differentiable w.r.t. every Gaussian tensor, cam_from_world
@@ -204,7 +205,7 @@ def render(gaussians: Gaussians, cam_from_world: torch.Tensor, calib: torch.Tens
             from .rasterize_cpp import rasterize_cpp
 
             img, alpha = rasterize_cpp(means2d, proj.conics, feats, opac, proj.radii, proj.depths,
-                                       width, height, bg, tile_size=tile_size or 16)
+                                       width, height, bg, tile_size=tile_size or 32)
         else:
             from .rasterize_torch import rasterize_torch
 

@@ -125,7 +125,8 @@ void stable_sort_by_key(const std::vector<uint64_t>& key, std::vector<int32_t>& 
   constexpr int kBits = 11, kBuckets = 1 << kBits, kPasses = (64 + kBits - 1) / kBits;
   std::vector<uint32_t> hist(size_t(kPasses) * kBuckets, 0);
   for (size_t i = 0; i < n; ++i)
-    for (int q = 0; q < kPasses; ++q) ++hist[q * kBuckets + ((key[i] >> (q * kBits)) & (kBuckets - 1))];
+    for (int q = 0; q < kPasses; ++q)
+      ++hist[q * kBuckets + ((key[i] >> (q * kBits)) & (kBuckets - 1))];
   idx.resize(n);
   for (size_t i = 0; i < n; ++i) idx[i] = int32_t(i);
   std::vector<int32_t> tmp(n);
@@ -357,8 +358,9 @@ inline void prefetch_splat(const Splat<scalar_t>* s) {
 }
 
 // Front to back over one tile's Gaussians: on_pair(k, p, px, py, alpha, vis, T_before) for
-// every contribution (p = pixel within the tile). T [npix] starts at 1 and ends as each pixel's final transmittance; done
-// [npix] marks pixels that stopped (or take no part); active counts the others.
+// every contribution (p = pixel within the tile). T [npix] starts at 1 and ends as each
+// pixel's final transmittance; done [npix] marks pixels that stopped (or take no part);
+// active counts the others.
 template <typename scalar_t, typename OnPair>
 inline void composite_tile(const TileBox& tb, const Splat<scalar_t>* splats,
                            const int64_t* ids, int64_t K, const scalar_t* feats, int64_t D,
