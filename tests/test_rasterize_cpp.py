@@ -32,7 +32,7 @@ def rel_l2(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a - b).norm() / b.norm().clamp_min(1e-300))
 
 
-def make_inputs(seed=0, C=2, N=240, W=53, H=29, dtype=torch.float64, scale=4.0):
+def make_inputs(seed=0, C=2, N=240, W=53, H=29, dtype=torch.float64, scale=4.0, D=4):
     """Projected Gaussians that exercise every rule.
 
     Random means over (and beyond) the image but for its right 17 columns (no box reaches
@@ -66,8 +66,8 @@ def make_inputs(seed=0, C=2, N=240, W=53, H=29, dtype=torch.float64, scale=4.0):
         m[:, ties] = torch.tensor([6.3, 20.7], dtype=dtype)
         radii[:, ties] = 6
         depths[:, ties] = 0.7
-    feats = torch.rand(C, N, 4, generator=g, dtype=dtype)
-    bg = torch.rand(C, 4, generator=g, dtype=dtype)
+    feats = torch.rand(C, N, D, generator=g, dtype=dtype)
+    bg = torch.rand(C, D, generator=g, dtype=dtype)
     return dict(means2d=m, conics=conics, features=feats, opacities=op, background=bg,
                 radii=radii, depths=depths, width=W, height=H)
 
@@ -105,9 +105,10 @@ def test_binning_matches_tile_intersections(ext, tile_size):
     assert torch.equal(owner, flat_ids)
 
 
-@pytest.mark.parametrize("seed,tile_size", [(0, 16), (1, 4), (2, 8), (3, 5)])
-def test_float64_matches_torch_twin(ext, seed, tile_size):
-    inp = make_inputs(seed=seed)
+@pytest.mark.parametrize("seed,tile_size,D", [(0, 16, 4), (1, 4, 4), (2, 8, 5), (3, 5, 3),
+                                              (4, 32, 2)])
+def test_float64_matches_torch_twin(ext, seed, tile_size, D):
+    inp = make_inputs(seed=seed, D=D)
     img, alpha, grads = run(rc.rasterize_cpp, inp, tile_size)
     ref_img, ref_alpha, ref_grads = run(rasterize_torch, inp, tile_size, max_elements=4096)
     # The scene exercises what it claims to.

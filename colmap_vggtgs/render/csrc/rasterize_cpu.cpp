@@ -20,9 +20,9 @@
 //               suffix S_k = sum_{j>k} w_j f_j.g + T_final bg.g. No transmittance is rebuilt by
 //               division and no suffix by subtracting prefix sums, so float32 stays accurate
 //               in deep opaque stacks. Each tile writes its pairs' gradients into a pair
-//               buffer laid out Gaussian-major (no two tiles write one row); each Gaussian
-//               then sums its contiguous rows in tile order. Results do not depend on the
-//               thread count.
+//               buffer laid out Gaussian-major (no two tiles write one row; one view at a
+//               time, to bound its size); each Gaussian then sums its contiguous rows in tile
+//               order. Results do not depend on the thread count.
 //
 // Arithmetic that decides the image (sigma, alpha, transmittance, the stop test) runs in the
 // input precision and in the torch twin's operation order; colour sums and all gradient
@@ -477,12 +477,17 @@ void backward_impl(const Splat<scalar_t>* splats, const torch::Tensor& feats,
   const scalar_t* gi = g_img.data_ptr<scalar_t>();
   const scalar_t* ga = g_alpha.data_ptr<scalar_t>();
   const int64_t n_tiles = g.C * g.TT;
-  const int64_t M = flat_ids.size(0);
   const int nt = threads();
-  // Every row is written once by its tile: no initialisation needed.
-  std::unique_ptr<double[]> pair_grad(new double[static_cast<size_t>(M) * cols]);
+  // Views take turns: the pair buffer holds one view's gradient rows (Gaussian-major, each
+  // written once by its tile: no initialisation needed).
+  int64_t max_rows = 0;
+  std::vector<std::vector<int64_t>> orders(g.C);
+  for (int64_t c = 0; c < g.C; ++c) {
+    max_rows = std::max(max_rows, gs[(c + 1) * g.N] - gs[c * g.N]);
+    orders[c] = tile_order(tc + c * g.TT, g.TT);
+  }
+  std::unique_ptr<double[]> pair_grad(new double[static_cast<size_t>(max_rows) * cols]);
   std::vector<double> tile_bg(static_cast<size_t>(n_tiles) * D, 0.0);
-  const std::vector<int64_t> order = tile_order(tc, n_tiles);
   const scalar_t a_max = static_cast<scalar_t>(kAlphaMax);
   const scalar_t half = static_cast<scalar_t>(kPixelOffset);
 
@@ -496,136 +501,138 @@ void backward_impl(const Splat<scalar_t>* splats, const torch::Tensor& feats,
     // S = sum over the pixel's later contributors of w f.g + T_final bg.g.
     std::vector<double> gout, R;
     std::vector<double> fsum_heap(DC > 0 ? 0 : D);
-#pragma omp for schedule(dynamic, 1)
-    for (int64_t i = 0; i < n_tiles; ++i) {
-      const int64_t t = order[i];
-      const TileBox tb(t, g);
-      const int64_t K = tc[t];
-      const int64_t* ids = fid + ts[t];
-      const scalar_t* bgc = bp + tb.c * D;
-      double* gbg = tile_bg.data() + t * D;
-      gout.resize(tb.npix * D);
-      R.resize(tb.npix);
-      T.resize(tb.npix);
-      done.resize(tb.npix);
-      int64_t active = 0;  // pixels with upstream gradient (the others are marked done)
-      for (int64_t p = 0; p < tb.npix; ++p) {
-        const int64_t pix = (tb.c * g.H + tb.Y0 + p / tb.tw) * g.W + tb.X0 + p % tb.tw;
-        bool any = ga[pix] != 0;
-        for (int64_t j = 0; j < D; ++j) {
-          gout[p * D + j] = static_cast<double>(gi[pix * D + j]);
-          any = any || gi[pix * D + j] != 0;
-        }
-        done[p] = !any;
-        active += any;
-      }
-      if (active == 0) {
-        // No upstream gradient in this tile: every pair's gradient is zero.
-        for (int64_t k = 0; k < K; ++k) {
-          double* row = pair_grad.get() + so[ts[t] + k] * cols;
-          for (int64_t j = 0; j < cols; ++j) row[j] = 0;
-        }
-        continue;
-      }
-      // Front to back: replay the forward decisions, record the contributions by Gaussian.
-      std::fill(T.begin(), T.end(), scalar_t(1));
-      events.clear();
-      ev_begin.assign(K + 1, -1);
-      composite_tile(tb, splats, ids, K, fp, D, T, done, active,
-                     [&](int64_t k, int64_t, int64_t px, int64_t py, scalar_t alpha,
-                         scalar_t vis, scalar_t Tk) {
-                       if (ev_begin[k] < 0) ev_begin[k] = static_cast<int64_t>(events.size());
-                       events.push_back(Event<scalar_t>{static_cast<uint16_t>(px - tb.X0),
-                                                        static_cast<uint16_t>(py - tb.Y0), alpha,
-                                                        vis, Tk});
-                     });
-      ev_begin[K] = static_cast<int64_t>(events.size());
-      for (int64_t k = K - 1; k >= 0; --k)
-        if (ev_begin[k] < 0) ev_begin[k] = ev_begin[k + 1];
-      for (int64_t p = 0; p < tb.npix; ++p) {
-        const double Tf = static_cast<double>(T[p]);
-        double bg_g = 0;
-        for (int64_t j = 0; j < D; ++j) {
-          bg_g += static_cast<double>(bgc[j]) * gout[p * D + j];
-          gbg[j] += Tf * gout[p * D + j];
-        }
-        const int64_t pix = (tb.c * g.H + tb.Y0 + p / tb.tw) * g.W + tb.X0 + p % tb.tw;
-        R[p] = Tf * bg_g - static_cast<double>(ga[pix]) * Tf;
-      }
-      // Back to front over the events, one Gaussian at a time:
-      // dL/dalpha_k = T_k f_k.g - (S_k - g_alpha T_final) / (1 - alpha_k).
-      double* Rp = R.data();
-      const double* gop = gout.data();
-      for (int64_t k = K - 1; k >= 0; --k) {
-        const Splat<scalar_t>& s = splats[ids[k]];
-        const scalar_t* f = fp + ids[k] * D;
-        double fd[DC > 0 ? DC : 1];
-        double fsum_local[DC > 0 ? DC : 1];
-        double* fsum = DC > 0 ? fsum_local : fsum_heap.data();
-        for (int64_t j = 0; j < D; ++j) fsum[j] = 0;
-        if (DC > 0)
-          for (int64_t j = 0; j < D; ++j) fd[j] = static_cast<double>(f[j]);
-        double g_mx = 0, g_my = 0, g_a = 0, g_b = 0, g_c = 0, g_o = 0;
-        const double a = s.a, b = s.b, c = s.c;
-        for (int64_t e = ev_begin[k + 1] - 1; e >= ev_begin[k]; --e) {
-          const Event<scalar_t>& ev = events[e];
-          const int64_t p = int64_t(ev.ly) * tb.tw + ev.lx;
-          const double* gp = gop + p * D;
-          const double alpha = static_cast<double>(ev.alpha);
-          const double Tk = static_cast<double>(ev.T);
-          const double w = alpha * Tk;
-          double fg = 0;
-          for (int64_t j = 0; j < D; ++j) {
-            fg += (DC > 0 ? fd[j] : static_cast<double>(f[j])) * gp[j];
-            fsum[j] += w * gp[j];
-          }
-          if (ev.alpha < a_max) {
-            const double d_alpha = Tk * fg - Rp[p] / (1 - alpha);
-            const double d_sigma = -alpha * d_alpha;
-            const double dx = static_cast<double>(
-                s.mx - (static_cast<scalar_t>(tb.X0 + ev.lx) + half));
-            const double dy = static_cast<double>(
-                s.my - (static_cast<scalar_t>(tb.Y0 + ev.ly) + half));
-            g_mx += d_sigma * (a * dx + b * dy);
-            g_my += d_sigma * (c * dy + b * dx);
-            g_a += d_sigma * dx * dx;
-            g_b += d_sigma * dx * dy;
-            g_c += d_sigma * dy * dy;
-            g_o += d_alpha * static_cast<double>(ev.vis);
-          }
-          Rp[p] += w * fg;
-        }
-        double* row = pair_grad.get() + so[ts[t] + k] * cols;
-        row[0] = g_mx;
-        row[1] = g_my;
-        row[2] = 0.5 * g_a;
-        row[3] = g_b;
-        row[4] = 0.5 * g_c;
-        row[5] = g_o;
-        for (int64_t j = 0; j < D; ++j) row[kGradCols + j] = fsum[j];
-      }
-    }
-
-    // Each Gaussian sums its pairs (stored Gaussian-major) in tile order.
-    const int64_t G = g.C * g.N;
-    scalar_t* gm = g_means.data_ptr<scalar_t>();
-    scalar_t* gc = g_conics.data_ptr<scalar_t>();
-    scalar_t* gf = g_feats.data_ptr<scalar_t>();
-    scalar_t* go = g_opac.data_ptr<scalar_t>();
     std::vector<double> sum(cols);
+    for (int64_t view = 0; view < g.C; ++view) {
+      const int64_t row0 = gs[view * g.N];  // the view's first row in the Gaussian-major order
+#pragma omp for schedule(dynamic, 1)
+      for (int64_t i = 0; i < g.TT; ++i) {
+        const int64_t t = view * g.TT + orders[view][i];
+        const TileBox tb(t, g);
+        const int64_t K = tc[t];
+        const int64_t* ids = fid + ts[t];
+        const scalar_t* bgc = bp + tb.c * D;
+        double* gbg = tile_bg.data() + t * D;
+        gout.resize(tb.npix * D);
+        R.resize(tb.npix);
+        T.resize(tb.npix);
+        done.resize(tb.npix);
+        int64_t active = 0;  // pixels with upstream gradient (the others are marked done)
+        for (int64_t p = 0; p < tb.npix; ++p) {
+          const int64_t pix = (tb.c * g.H + tb.Y0 + p / tb.tw) * g.W + tb.X0 + p % tb.tw;
+          bool any = ga[pix] != 0;
+          for (int64_t j = 0; j < D; ++j) {
+            gout[p * D + j] = static_cast<double>(gi[pix * D + j]);
+            any = any || gi[pix * D + j] != 0;
+          }
+          done[p] = !any;
+          active += any;
+        }
+        if (active == 0) {
+          // No upstream gradient in this tile: every pair's gradient is zero.
+          for (int64_t k = 0; k < K; ++k) {
+            double* row = pair_grad.get() + (so[ts[t] + k] - row0) * cols;
+            for (int64_t j = 0; j < cols; ++j) row[j] = 0;
+          }
+          continue;
+        }
+        // Front to back: replay the forward decisions, record the contributions by Gaussian.
+        std::fill(T.begin(), T.end(), scalar_t(1));
+        events.clear();
+        ev_begin.assign(K + 1, -1);
+        composite_tile(tb, splats, ids, K, fp, D, T, done, active,
+                       [&](int64_t k, int64_t, int64_t px, int64_t py, scalar_t alpha,
+                           scalar_t vis, scalar_t Tk) {
+                         if (ev_begin[k] < 0) ev_begin[k] = static_cast<int64_t>(events.size());
+                         events.push_back(Event<scalar_t>{static_cast<uint16_t>(px - tb.X0),
+                                                          static_cast<uint16_t>(py - tb.Y0), alpha,
+                                                          vis, Tk});
+                       });
+        ev_begin[K] = static_cast<int64_t>(events.size());
+        for (int64_t k = K - 1; k >= 0; --k)
+          if (ev_begin[k] < 0) ev_begin[k] = ev_begin[k + 1];
+        for (int64_t p = 0; p < tb.npix; ++p) {
+          const double Tf = static_cast<double>(T[p]);
+          double bg_g = 0;
+          for (int64_t j = 0; j < D; ++j) {
+            bg_g += static_cast<double>(bgc[j]) * gout[p * D + j];
+            gbg[j] += Tf * gout[p * D + j];
+          }
+          const int64_t pix = (tb.c * g.H + tb.Y0 + p / tb.tw) * g.W + tb.X0 + p % tb.tw;
+          R[p] = Tf * bg_g - static_cast<double>(ga[pix]) * Tf;
+        }
+        // Back to front over the events, one Gaussian at a time:
+        // dL/dalpha_k = T_k f_k.g - (S_k - g_alpha T_final) / (1 - alpha_k).
+        double* Rp = R.data();
+        const double* gop = gout.data();
+        for (int64_t k = K - 1; k >= 0; --k) {
+          const Splat<scalar_t>& s = splats[ids[k]];
+          const scalar_t* f = fp + ids[k] * D;
+          double fd[DC > 0 ? DC : 1];
+          double fsum_local[DC > 0 ? DC : 1];
+          double* fsum = DC > 0 ? fsum_local : fsum_heap.data();
+          for (int64_t j = 0; j < D; ++j) fsum[j] = 0;
+          if (DC > 0)
+            for (int64_t j = 0; j < D; ++j) fd[j] = static_cast<double>(f[j]);
+          double g_mx = 0, g_my = 0, g_a = 0, g_b = 0, g_c = 0, g_o = 0;
+          const double a = s.a, b = s.b, c = s.c;
+          for (int64_t e = ev_begin[k + 1] - 1; e >= ev_begin[k]; --e) {
+            const Event<scalar_t>& ev = events[e];
+            const int64_t p = int64_t(ev.ly) * tb.tw + ev.lx;
+            const double* gp = gop + p * D;
+            const double alpha = static_cast<double>(ev.alpha);
+            const double Tk = static_cast<double>(ev.T);
+            const double w = alpha * Tk;
+            double fg = 0;
+            for (int64_t j = 0; j < D; ++j) {
+              fg += (DC > 0 ? fd[j] : static_cast<double>(f[j])) * gp[j];
+              fsum[j] += w * gp[j];
+            }
+            if (ev.alpha < a_max) {
+              const double d_alpha = Tk * fg - Rp[p] / (1 - alpha);
+              const double d_sigma = -alpha * d_alpha;
+              const double dx = static_cast<double>(
+                  s.mx - (static_cast<scalar_t>(tb.X0 + ev.lx) + half));
+              const double dy = static_cast<double>(
+                  s.my - (static_cast<scalar_t>(tb.Y0 + ev.ly) + half));
+              g_mx += d_sigma * (a * dx + b * dy);
+              g_my += d_sigma * (c * dy + b * dx);
+              g_a += d_sigma * dx * dx;
+              g_b += d_sigma * dx * dy;
+              g_c += d_sigma * dy * dy;
+              g_o += d_alpha * static_cast<double>(ev.vis);
+            }
+            Rp[p] += w * fg;
+          }
+          double* row = pair_grad.get() + (so[ts[t] + k] - row0) * cols;
+          row[0] = g_mx;
+          row[1] = g_my;
+          row[2] = 0.5 * g_a;
+          row[3] = g_b;
+          row[4] = 0.5 * g_c;
+          row[5] = g_o;
+          for (int64_t j = 0; j < D; ++j) row[kGradCols + j] = fsum[j];
+        }
+      }
+
+      // Each Gaussian of the view sums its pairs (stored Gaussian-major) in tile order.
+      scalar_t* gm = g_means.data_ptr<scalar_t>();
+      scalar_t* gc = g_conics.data_ptr<scalar_t>();
+      scalar_t* gf = g_feats.data_ptr<scalar_t>();
+      scalar_t* go = g_opac.data_ptr<scalar_t>();
 #pragma omp for schedule(static)
-    for (int64_t k = 0; k < G; ++k) {
-      std::fill(sum.begin(), sum.end(), 0.0);
-      for (const double* row = pair_grad.get() + gs[k] * cols;
-           row < pair_grad.get() + gs[k + 1] * cols; row += cols)
-        for (int64_t j = 0; j < cols; ++j) sum[j] += row[j];
-      gm[2 * k] = static_cast<scalar_t>(sum[0]);
-      gm[2 * k + 1] = static_cast<scalar_t>(sum[1]);
-      gc[3 * k] = static_cast<scalar_t>(sum[2]);
-      gc[3 * k + 1] = static_cast<scalar_t>(sum[3]);
-      gc[3 * k + 2] = static_cast<scalar_t>(sum[4]);
-      go[k] = static_cast<scalar_t>(sum[5]);
-      for (int64_t j = 0; j < D; ++j) gf[k * D + j] = static_cast<scalar_t>(sum[kGradCols + j]);
+      for (int64_t k = view * g.N; k < (view + 1) * g.N; ++k) {
+        std::fill(sum.begin(), sum.end(), 0.0);
+        for (const double* row = pair_grad.get() + (gs[k] - row0) * cols;
+             row < pair_grad.get() + (gs[k + 1] - row0) * cols; row += cols)
+          for (int64_t j = 0; j < cols; ++j) sum[j] += row[j];
+        gm[2 * k] = static_cast<scalar_t>(sum[0]);
+        gm[2 * k + 1] = static_cast<scalar_t>(sum[1]);
+        gc[3 * k] = static_cast<scalar_t>(sum[2]);
+        gc[3 * k + 1] = static_cast<scalar_t>(sum[3]);
+        gc[3 * k + 2] = static_cast<scalar_t>(sum[4]);
+        go[k] = static_cast<scalar_t>(sum[5]);
+        for (int64_t j = 0; j < D; ++j) gf[k * D + j] = static_cast<scalar_t>(sum[kGradCols + j]);
+      }  // (the barrier here keeps the next view from overwriting rows still being read)
     }
   }
   scalar_t* gb = g_bg.data_ptr<scalar_t>();
