@@ -136,10 +136,16 @@ def test_gsplat_backend_matches_cpu_rasterizer():
     assert (out_g.alpha - out_t.alpha).abs().max() < 1e-4
     cov = out_g.alpha > 0.5
     assert ((out_g.depth - out_t.depth).abs()[cov] / out_t.depth[cov]).max() < 1e-4
-    # and the CPU copy of the scene gives the same image
+    # and the CPU copy of the scene gives the same image. That path also projects differently
+    # (float32 torch analytic projection instead of the fused kernel's float64 registers), so a
+    # Gaussian sitting on the 1/255 alpha cut or the transmittance stop may flip in a few pixels
+    # (seen on an H200: 4e-4 at one pixel); the bulk must agree as tightly as above.
     gs_cpu = gs.to("cpu")
     out_c = render(gs_cpu, T.cpu(), calib.cpu(), CAM.width, CAM.height, background=bg.cpu())
-    assert (out_g.rgb.cpu() - out_c.rgb).abs().max() < 1e-4
+    diff = (out_g.rgb.cpu() - out_c.rgb).abs()
+    assert diff.mean() < 1e-6
+    assert torch.quantile(diff.flatten(), 0.999) < 1e-4
+    assert diff.max() < 2e-3
 
 
 def test_gsplat_backend_gradients_match_torch_rasterizer():
