@@ -29,7 +29,9 @@ Examples::
     python examples/benchmark.py --data ../shared/data/tum_fr3_office_17
     python examples/benchmark.py --frames 300
 
-Writes ``OUT/benchmark.json`` next to the run folder's own files.
+Needs the package installed (``pip install -e .``: ``cli/`` and ``exporters/`` are mapped into
+``colmap_vggtgs`` at install time). Writes ``OUT/benchmark.json`` next to the run folder's own
+files.
 """
 
 from __future__ import annotations
@@ -181,7 +183,8 @@ def main(argv: list[str] | None = None) -> int:
     for k, v, share, pk in rows:
         lines.append(f"{k:<16}{v:>10.2f}{share:>8.1f}%{(f'{pk:.0f}' if pk is not None else '-'):>15}")
     other = wall - sum(timings.values())
-    lines.append(f"{'(other)':<16}{other:>10.2f}{100 * other / wall:>8.1f}%{'':>15}")
+    pk_export = f"{peaks['export']:.0f}" if "export" in peaks else "-"
+    lines.append(f"{'export+other':<16}{other:>10.2f}{100 * other / wall:>8.1f}%{pk_export:>15}")
     peak_all = max(peaks.values()) if peaks else None
     lines.append(f"{'total':<16}{wall:>10.2f}{100.0:>8.1f}%{(f'{peak_all:.0f}' if peak_all else '-'):>15}")
     lines.append(f"full FPS {n_frames / wall:.3f} ({n_frames} frames / {wall:.1f} s, frame reading included)   "
