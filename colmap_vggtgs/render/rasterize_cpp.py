@@ -156,7 +156,8 @@ def rasterize_cpp(means2d: torch.Tensor, conics: torch.Tensor, features: torch.T
         opacities: [C, N] (or broadcastable to it) in [0, 1]. radii: [C, N, 2] int
             (0 = culled). depths: [C, N] sort key.
         width, height: image size. background: [C, D] or None (zeros).
-        tile_size: tile edge (radii are opacity-aware, so the image does not depend on it).
+        tile_size: tile edge, 1..256 (radii are opacity-aware, so the image does not depend
+            on it; render() uses 32, the fastest here).
         max_elements, analytic_backward: accepted for signature compatibility, unused (the
             extension needs no chunking and always runs its analytic backward).
 
@@ -184,8 +185,9 @@ def rasterize_cpp(means2d: torch.Tensor, conics: torch.Tensor, features: torch.T
     _check("background", background, (C, D), dtype)
     if not 1 <= int(tile_size) <= 256:
         raise ValueError(f"tile_size must be in [1, 256], got {tile_size}")
-    if opacities.dtype != dtype:
-        raise ValueError(f"opacities must be {dtype} like features, got {opacities.dtype}")
+    if opacities.dtype != dtype or opacities.device.type != "cpu":
+        raise ValueError(f"opacities must be a CPU {dtype} tensor like features, got "
+                         f"{opacities.dtype} on {opacities.device}")
     opacities = opacities.expand(C, N)
     return _RasterizeCpp.apply(means2d, conics, features, opacities, background, radii, depths,
                                int(width), int(height), int(tile_size))

@@ -24,9 +24,9 @@
 //               time, to bound its size); each Gaussian then sums its contiguous rows in tile
 //               order. Results do not depend on the thread count.
 //
-// Arithmetic that decides the image (sigma, alpha, transmittance, the stop test) runs in the
-// input precision and in the torch twin's operation order; colour sums and all gradient
-// arithmetic run in double.
+// Arithmetic that decides the image (sigma, alpha, transmittance, the stop test) and the
+// colour sums run in the input precision, in the torch twin's operation order; all gradient
+// arithmetic runs in double.
 
 #include <torch/extension.h>
 
@@ -687,8 +687,10 @@ void check_bins(const Grid& g, const torch::Tensor& flat_ids, const torch::Tenso
 
 std::vector<torch::Tensor> bin(torch::Tensor means2d, torch::Tensor radii, torch::Tensor depths,
                                int64_t width, int64_t height, int64_t tile_size) {
-  TORCH_CHECK(means2d.dim() == 3 && means2d.size(2) == 2 && means2d.is_contiguous(),
-              "means2d must be contiguous [C, N, 2]");
+  TORCH_CHECK(means2d.dim() == 3 && means2d.size(2) == 2 && means2d.is_contiguous() &&
+                  means2d.device().is_cpu() && radii.device().is_cpu() &&
+                  depths.device().is_cpu(),
+              "means2d must be contiguous [C, N, 2] (CPU tensors)");
   const int64_t C = means2d.size(0), N = means2d.size(1);
   TORCH_CHECK(radii.sizes() == torch::IntArrayRef({C, N, 2}) &&
                   radii.scalar_type() == torch::kInt32 && radii.is_contiguous(),
