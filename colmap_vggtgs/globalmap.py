@@ -43,11 +43,13 @@ def align_sequence(submaps: list[SubmapResult], source, settings: Settings, devi
         ref, src = submaps[k - 1], submaps[k]
         entry: dict[str, Any] = {"ref": ref.index, "src": src.index}
         if not _shares_keyframe(ref, src):
-            log.warning("submaps %d and %d share no keyframe (a window in between failed); "
-                        "the trajectory is broken here and continues with an identity link", ref.index, src.index)
-            report["breaks"].append({"ref": ref.index, "src": src.index})
-            rel = Sim3()
-            entry.update(kind="break")
+            # A failed window, or an overlap keyframe the frontend could not register: link the
+            # submaps through their nearest keyframes in time instead of breaking the trajectory.
+            rel, how = bridge_gap(ref, src, source)
+            log.warning("submaps %d and %d share no keyframe (a failed window or an unregistered overlap "
+                        "frame); linked %s", ref.index, src.index, how)
+            report["breaks"].append({"ref": ref.index, "src": src.index, "link": how})
+            entry.update(kind="gap", link=how)
         else:
             try:
                 g: GNAResult = align_consecutive(ref, src, settings.gna)
@@ -73,6 +75,42 @@ def align_sequence(submaps: list[SubmapResult], source, settings: Settings, devi
     report["loops_accepted"] = sum(1 for r in report["loops"] if r.get("accepted"))
     report["loops_rejected"] = sum(1 for r in report["loops"] if not r.get("accepted"))
     return world, report
+
+
+def bridge_gap(ref: SubmapResult, src: SubmapResult, source) -> tuple[Sim3, str]:
+    """``ref_from_src`` for consecutive submaps without a shared keyframe, and how it was found.
+
+    Uses ``ref``'s last keyframe and ``src``'s first (neighbours in time): first the feature
+    bridge of loop closure (matches lifted with ``ref``'s rendered depth, PnP in ``src``'s frame,
+    scale from ``src``'s depth); if that fails, pose continuity: ``src``'s first camera is put on
+    ``ref``'s last camera, with the scale from the ratio of their median rendered depths.
+    """
+    from .align.loops import colmap_bridge
+    from .geometry import se3_inverse
+
+    i_ref = int(np.argmax(ref.frame_indices))
+    i_src = int(np.argmin(src.frame_indices))
+    why = ""
+    try:
+        imgs = source.load_many([int(ref.frame_indices[i_ref]), int(src.frame_indices[i_src])])
+        b = colmap_bridge(src, imgs[1], i_src, ref, imgs[0], i_ref)
+        if b.ok:
+            return b.matched_from_query, f"by feature matching (frames {ref.frame_indices[i_ref]} and " \
+                                         f"{src.frame_indices[i_src]}, {b.num_inliers} PnP inliers)"
+        why = b.message
+    except Exception as e:  # a best-effort link: never fatal
+        why = str(e)
+    T_r = np.asarray(ref.cam_from_world[i_ref], np.float64)
+    T_s = np.asarray(src.cam_from_world[i_src], np.float64)
+    d_r = np.asarray(ref.depth[i_ref], np.float64)
+    d_s = np.asarray(src.depth[i_src], np.float64)
+    scale = 1.0
+    if (d_r > 0).any() and (d_s > 0).any():
+        scale = float(np.median(d_r[d_r > 0]) / np.median(d_s[d_s > 0]))
+    R = T_r[:3, :3].T @ T_s[:3, :3]
+    c_r = se3_inverse(T_r)[:3, 3]
+    c_s = se3_inverse(T_s)[:3, 3]
+    return Sim3(scale, R, c_r - scale * R @ c_s), f"by pose continuity (feature bridge failed: {why})"
 
 
 def _loops(submaps, source, settings: Settings, chain: list[Sim3], report: dict, frontend_factory):

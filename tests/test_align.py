@@ -261,3 +261,41 @@ def test_vggt_bridge_with_ground_truth_frontend(loop_seq):
     assert res.ok, res.message
     gt = gt_world_from_submap(loop_seq, M, 1.0).inverse() @ gt_world_from_submap(loop_seq, Q, 1.3)
     _sim3_close(res.matched_from_query, gt, rot_deg=1e-5, rel_s=1e-4, trans=1e-4)
+
+
+def test_gap_between_submaps_is_linked_by_pose_continuity():
+    """Consecutive submaps without a shared keyframe (their overlap frame failed to register):
+    when the feature bridge cannot run, the link puts the later submap's first camera on the
+    earlier one's last camera, with the scale from the rendered depths. With the two frames
+    showing the same view, that is the exact ref_from_src."""
+    from types import SimpleNamespace
+
+    from colmap_vggtgs.geometry import Sim3, so3_exp
+    from colmap_vggtgs.globalmap import bridge_gap
+
+    rng = np.random.default_rng(4)
+    T_r = np.eye(4)
+    T_r[:3, :3] = so3_exp(torch.tensor(rng.normal(size=3) * 0.3)).numpy()
+    T_r[:3, 3] = rng.normal(size=3)
+    src_from_ref = Sim3(1.7, so3_exp(torch.tensor([0.2, -0.4, 0.1], dtype=torch.float64)).numpy(),
+                        np.array([0.5, -1.0, 2.0]))
+    R, t, s = src_from_ref.R, src_from_ref.t, src_from_ref.s
+    T_s = np.eye(4)
+    T_s[:3, :3] = T_r[:3, :3] @ R.T
+    T_s[:3, 3] = s * T_r[:3, 3] - T_r[:3, :3] @ R.T @ t
+    depth = rng.uniform(1.0, 3.0, size=(12, 16))
+    ref = SimpleNamespace(frame_indices=[0, 2, 5], cam_from_world=np.stack([np.eye(4), np.eye(4), T_r]),
+                          depth=np.stack([depth, depth, depth]))
+    src = SimpleNamespace(frame_indices=[6, 8], cam_from_world=np.stack([T_s, np.eye(4)]),
+                          depth=np.stack([s * depth, depth]))
+
+    class NoImages:
+        def load_many(self, frames):
+            raise OSError("no images in this test")
+
+    rel, how = bridge_gap(ref, src, NoImages())
+    assert "continuity" in how and "no images" in how
+    want = src_from_ref.inverse()
+    assert rel.s == pytest.approx(want.s, rel=1e-12)
+    np.testing.assert_allclose(rel.R, want.R, atol=1e-12)
+    np.testing.assert_allclose(rel.t, want.t, atol=1e-12)
