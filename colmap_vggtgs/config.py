@@ -120,8 +120,8 @@ class BASettings:
     seed: int = 0  # view sampling and split noise (combined with the submap index)
     nan_lr_factor: float = 0.5  # learning rates are multiplied by this after a reverted step
     max_nan_reverts: int = 20  # stop the BA (status "degenerate") after this many reverts
-    render_backend: str = "auto"  # auto (gsplat on CUDA, torch elsewhere) | gsplat | torch
-    render_tile_size: int = 0  # rasterizer tile edge (px); 0: 16 on CUDA, 8 on CPU (~2.5x faster there)
+    render_backend: str = "auto"  # auto (gsplat on CUDA, torch elsewhere) | gsplat | torch | torch-ops
+    render_tile_size: int = 0  # rasterizer tile edge (px); 0: the backend default (16 gsplat, 32 C++ CPU, 4 torch-ops)
 
     def validate(self) -> None:
         _check(self.iterations >= 0, "ba.iterations must be >= 0")
@@ -130,7 +130,8 @@ class BASettings:
         _check(self.init_scale_factor > 0, "ba.init_scale_factor must be > 0")
         _check(self.s_k > 0 and self.s_p > 0, "ba.s_k and ba.s_p must be > 0")
         _check(self.sh_degree in (0, 1, 2, 3), "ba.sh_degree must be 0..3")
-        _check(self.render_backend in ("auto", "gsplat", "torch"), "ba.render_backend must be auto, gsplat or torch")
+        _check(self.render_backend in ("auto", "gsplat", "torch", "torch-ops"),
+               "ba.render_backend must be auto, gsplat, torch or torch-ops")
         _check(self.views_per_iter >= 0, "ba.views_per_iter must be >= 0")
         _check(0 < self.nan_lr_factor <= 1, "ba.nan_lr_factor must be in (0, 1]")
 
@@ -209,11 +210,12 @@ class TrackingSettings:
     lr_exposure: float = 1e-2
     min_alpha: float = 0.5  # photometric loss only where the submap covers the pixel
     black_threshold: float = 0.02  # pixels darker than this in every channel are border, not image
-    render_backend: str = "auto"  # rasterizer: auto (gsplat on CUDA, torch on CPU) | gsplat | torch
+    render_backend: str = "auto"  # rasterizer: auto (gsplat on CUDA, torch on CPU) | gsplat | torch | torch-ops
 
     def validate(self) -> None:
         _check(self.iterations >= 0, "tracking.iterations must be >= 0")
-        _check(self.render_backend in ("auto", "gsplat", "torch"), "tracking.render_backend must be auto, gsplat or torch")
+        _check(self.render_backend in ("auto", "gsplat", "torch", "torch-ops"),
+               "tracking.render_backend must be auto, gsplat, torch or torch-ops")
         _check(self.batch_size >= 1, "tracking.batch_size must be >= 1")
         _check(0 < self.lr_final_factor <= 1, "tracking.lr_final_factor must be in (0, 1]")
         _check(self.optimizer in ("adam", "lbfgs"), "tracking.optimizer must be adam or lbfgs")

@@ -120,11 +120,12 @@ def test_float64_matches_torch_twin(ext, seed, tile_size, D):
         assert rel_l2(grads[k], ref_grads[k]) < 1e-10, k
         assert (grads[k] - ref_grads[k]).abs().max() < 1e-9 * ref_grads[k].abs().max(), k
     assert (grads["means2d"][:, :12] == 0).all()  # culled Gaussians get no gradient
-    # rasterize_torch's analytic backward drops the background gradient of pixels in tiles
-    # without Gaussians; its autograd twin does not, and neither does the extension.
+    # The background gradient includes the pixels of tiles no Gaussian touches, in both
+    # backwards of rasterize_torch (the analytic one used to drop them) and in the extension.
     _, _, auto_grads = run(rasterize_torch, inp, tile_size, max_elements=4096,
                            analytic_backward=False)
     assert rel_l2(grads["background"], auto_grads["background"]) < 1e-10
+    assert rel_l2(ref_grads["background"], auto_grads["background"]) < 1e-10
     assert rel_l2(grads["opacities"], auto_grads["opacities"]) < 1e-9
 
 

@@ -134,7 +134,7 @@ class SubmapBA:
         self.stats = GradientStats(self.num_init, dev)
         self.rng = np.random.default_rng((s.seed, index))
         self.split_generator = torch.Generator(device=dev).manual_seed(int(s.seed) * 1000003 + index)
-        self.tile_size = s.render_tile_size or (16 if self.device.type == "cuda" else 8)
+        self.tile_size = s.render_tile_size or None  # None: the renderer's per-backend default
         self.iteration = 0
         self.loss_history: list[float] = []
         self.term_history: list[LossTerms] = []

@@ -397,6 +397,12 @@ class _RasterizeTorch(torch.autograd.Function):
         go = torch.zeros_like(op_flat)
         gf = torch.zeros_like(f_flat)
         gbg = torch.zeros_like(background)
+        # Pixels of tiles no Gaussian touches show the background alone: their whole upstream
+        # gradient goes to it (the chunks below cover only the touched tiles).
+        untouched = torch.ones(C * H * W, dtype=torch.bool, device=features.device)
+        for ch in ctx.chunks:
+            untouched[ch["pid"][ch["inside"]]] = False
+        gbg += (g_img * untouched[:, None].to(dtype)).reshape(C, H * W, D).sum(1)
         # pixels outside the image belong to no output: zero upstream gradient there
         for ch, (out, tf) in zip(ctx.chunks, ctx.saved_out):
             pix = torch.stack([ch["px"], ch["py"]], -1).to(dtype) + GSPLAT_PIXEL_OFFSET
