@@ -348,8 +348,13 @@ def gna_refine(ref: SubmapResult, src: SubmapResult, init: Sim3, s0: Optional[fl
     loss_init, inliers_init = obj.normalised(u0)
     result.s_star, result.loss, result.loss_init = math.exp(u), loss_star, loss_init
     result.inlier_fraction, result.inlier_fraction_init = inliers, inliers_init
+    # The inlier fraction is a loop-verification test (it rejects other scenes). Sequential
+    # submaps are the same scene by construction and start from the camera-tied transform:
+    # there the paper's rule alone applies (keep s* when it lowers the normalised objective).
+    # On fr1/rpy (COLMAP frontend) requiring it kept s0 on every edge: keyframe ATE 4.52 cm,
+    # against 4.34 cm without it.
     result.success = bool(np.isfinite(loss_star) and np.isfinite(loss_init)
-                          and inliers >= settings.min_inlier_fraction)
+                          and (mode == "sequential" or inliers >= settings.min_inlier_fraction))
     result.improved = bool(result.success and loss_star < loss_init)
     keep = result.improved or (mode == "verify" and result.success)
     result.kept_scale = math.exp(u) if keep else s0
