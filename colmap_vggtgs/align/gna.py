@@ -105,9 +105,11 @@ def _visible_in_view(points_world: np.ndarray, cam_from_world: np.ndarray, subma
     H, W = depth.shape
     if (W, H) != (cam.width, cam.height):  # depth stored at another size: rescale pixels
         uv = (uv + 0.5) * np.array([W / cam.width, H / cam.height]) - 0.5
+    finite = np.isfinite(uv).all(1)  # points behind the camera or beyond the lens' field of view
+    uv = np.where(finite[:, None], uv, -1.0)
     x = np.round(uv[:, 0]).astype(np.int64)
     y = np.round(uv[:, 1]).astype(np.int64)
-    ok &= (x >= 0) & (x < W) & (y >= 0) & (y < H) & np.isfinite(uv).all(1)
+    ok &= (x >= 0) & (x < W) & (y >= 0) & (y < H) & finite
     out = np.zeros(len(points_world), dtype=bool)
     idx = np.nonzero(ok)[0]
     out[idx] = depth[y[idx], x[idx]] > 0
