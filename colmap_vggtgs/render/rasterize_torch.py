@@ -456,16 +456,13 @@ def rasterize_torch(means2d: torch.Tensor, conics: torch.Tensor, features: torch
 
 def _rasterize_autograd(means2d, conics, features, opacities, radii, depths, width, height,
                         background, tile_size=TILE_SIZE, max_elements=1 << 22):
+    """The autograd twin: the same chunks as the analytic path, each composited by
+    :func:`_composite_chunk` (checkpointed when gradients are needed)."""
     C, N, D = features.shape
     dtype, device = features.dtype, features.device
     if background is None:
         background = torch.zeros(C, D, dtype=dtype, device=device)
-    TW = math.ceil(width / tile_size)
-    TH = math.ceil(height / tile_size)
-    TT = TW * TH
-    P = tile_size * tile_size
-    flat_ids, tile_starts, tile_counts = tile_intersections(
-        means2d.detach(), radii, depths.detach(), width, height, tile_size)
+    chunks = _chunks(means2d.detach(), radii, depths.detach(), width, height, tile_size, max_elements)
 
     m_flat = (means2d + GSPLAT_PIXEL_OFFSET).reshape(-1, 2)
     con_flat = conics.reshape(-1, 3)
@@ -475,49 +472,23 @@ def _rasterize_autograd(means2d, conics, features, opacities, radii, depths, wid
     # Every pixel starts as background with alpha 0; covered tiles overwrite their pixels.
     img = background[:, None, :].expand(C, height * width, D).reshape(C * height * width, D)
     alp = torch.zeros(C * height * width, dtype=dtype, device=device)
-
-    ly, lx = torch.meshgrid(torch.arange(tile_size, device=device),
-                            torch.arange(tile_size, device=device), indexing="ij")
-    ly, lx = ly.reshape(-1), lx.reshape(-1)  # [P]
-
-    tiles = torch.nonzero(tile_counts > 0).reshape(-1)
-    if tiles.numel() == 0:
+    if not chunks:
         return img.reshape(C, height, width, D), alp.reshape(C, height, width)
-    counts = tile_counts[tiles]
-    srt = torch.sort(counts, descending=True)
-    tiles, counts = tiles[srt.indices], srt.values
-    counts_list = counts.tolist()
 
     vals, alphas, pix_ids = [], [], []
-    i = 0
-    n_tiles = len(counts_list)
     use_ckpt = torch.is_grad_enabled() and any(
         t.requires_grad for t in (means2d, conics, features, opacities, background))
-    while i < n_tiles:
-        K = counts_list[i]
-        # The live block is [T, P, BLOCK]; the gathered per-tile lists [T, K] are small.
-        T = max(1, min(n_tiles - i, max_elements // (P * min(K, BLOCK))))
-        tsel = tiles[i:i + T]
-        i += T
-        kk = torch.arange(K, device=device)
-        valid = kk[None, :] < tile_counts[tsel][:, None]  # [T, K]
-        idx = (tile_starts[tsel][:, None] + kk[None, :]).clamp_max(max(0, flat_ids.numel() - 1))
-        gid = torch.where(valid, flat_ids[idx], torch.zeros_like(idx))  # [T, K] into C*N
-        view = tsel // TT
-        local = tsel % TT
-        px = (local % TW)[:, None] * tile_size + lx[None, :]  # [T, P]
-        py = (local // TW)[:, None] * tile_size + ly[None, :]
-        pix = torch.stack([px, py], -1).to(dtype) + GSPLAT_PIXEL_OFFSET
-        inside = (px < width) & (py < height)
-        args = (pix, m_flat[gid], con_flat[gid], op_flat[gid], f_flat[gid], valid, background[view])
+    for ch in chunks:
+        gid, ins = ch["gid"], ch["inside"]
+        pix = torch.stack([ch["px"], ch["py"]], -1).to(dtype) + GSPLAT_PIXEL_OFFSET
+        args = (pix, m_flat[gid], con_flat[gid], op_flat[gid], f_flat[gid], ch["valid"], background[ch["view"]])
         if use_ckpt:
             out, a = checkpoint(_composite_chunk, *args, use_reentrant=False)
         else:
             out, a = _composite_chunk(*args)
-        pid = (view[:, None] * height + py) * width + px
-        vals.append(out[inside])
-        alphas.append(a[inside])
-        pix_ids.append(pid[inside])
+        vals.append(out[ins])
+        alphas.append(a[ins])
+        pix_ids.append(ch["pid"][ins])
     pix_ids = torch.cat(pix_ids)
     img = img.index_copy(0, pix_ids, torch.cat(vals))
     alp = alp.index_copy(0, pix_ids, torch.cat(alphas))
