@@ -449,3 +449,28 @@ def test_ba_calibration_converges_from_consistent_structure(synthetic_window):
     print(f"projection error {e0:.2f} -> {e1:.2f} px, camera {ba.camera()}")
     assert e1 <= 0.4 * e0, (e0, e1)
     assert ba.camera().k1 < -0.08  # the barrel distortion is being recovered (truth -0.25)
+
+
+def test_anchor_carry_keeps_uncarriable_points_and_finite_gradients():
+    """A Gaussian far outside its host camera's monotonic field of view (normalised radius 17
+    under k2 < 0) cannot be re-lifted: it keeps its position and adds no NaN to the pose or
+    calibration gradients, while an ordinary point moves with the new calibration exactly."""
+    from colmap_vggtgs.camera import project_points
+    from colmap_vggtgs.mapping.ba import _carry_means
+
+    k0 = torch.tensor([138.0, 143.0, 84.6, 60.6, -0.126, -0.110, -0.038, 0.0024, 0.0010])
+    k1 = (k0 * torch.tensor([1.02, 1.02, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0])).requires_grad_(True)
+    T = torch.eye(4).repeat(2, 1, 1)
+    X = torch.tensor([[0.1, -0.05, 2.0], [17.0 * 3.5, 0.0, 3.5]])
+    T1 = T.clone().requires_grad_(True)
+    moved = _carry_means(X, k0, T, k1, T1)
+    assert torch.isfinite(moved).all()
+    assert torch.equal(moved[1], X[1])  # not carried
+    # the carried point keeps its host pixel and depth under the new calibration
+    px0, _ = project_points(X[:1], k0, 1e9)
+    px1, _ = project_points(moved[:1].detach(), k1.detach(), 1e9)
+    torch.testing.assert_close(px1, px0, atol=1e-3, rtol=0)
+    assert moved[0, 2].item() == pytest.approx(2.0, abs=1e-6)
+    moved.sum().backward()
+    assert torch.isfinite(k1.grad).all() and torch.isfinite(T1.grad).all()
+    assert k1.grad[0].abs() > 0  # the carried point does depend on the focal length

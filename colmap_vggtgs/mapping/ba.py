@@ -109,7 +109,7 @@ class SubmapBA:
                                            optimize_distortion=settings.optimize_distortion,
                                            device=dev)
         T0 = torch.as_tensor(np.asarray(prior.cam_from_world, dtype=np.float64), device=dev)
-        self.poses = PoseParameters(T0, fixed=(0,))
+        self.poses = PoseParameters(T0, fixed=(0,), translation_scale=settings.pose_translation_scale)
         # exposure: frame 0 is fixed at (0, 0) in the stabilised variant
         n_exp = S - 1 if settings.exposure_stabilized else S
         self.exp_a = torch.nn.Parameter(torch.zeros(n_exp, device=dev), requires_grad=settings.optimize_exposure)
@@ -394,19 +394,36 @@ def _carry_means(X: torch.Tensor, k_from: torch.Tensor, T_from: torch.Tensor, k_
                  T_to: torch.Tensor) -> torch.Tensor:
     """World points [N, 3] moved so that their pixel and depth in their host cameras stay the
     same when the host poses change from ``T_from`` to ``T_to`` [N, 4, 4] (cam_from_world) and
-    the calibration from ``k_from`` to ``k_to`` [9] (fx, fy, cx, cy, k1, k2, k3, p1, p2)."""
+    the calibration from ``k_from`` to ``k_to`` [9] (fx, fy, cx, cy, k1, k2, k3, p1, p2).
+
+    Points that cannot be carried keep their position (and get no anchoring derivative): behind
+    their host camera, or at a host pixel whose undistortion under ``k_to`` does not converge
+    (outside the distortion model's monotonic field of view). The undistortion is first run
+    without gradients to find them, and the differentiable pass sees a harmless pixel in their
+    place, so no NaN reaches the calibration or pose gradients through them.
+    """
     from ..camera import distort_normalized, unproject_pixels
 
     R0, t0 = T_from[:, :3, :3], T_from[:, :3, 3]
     xc = torch.einsum("nij,nj->ni", R0, X) + t0
     z = xc[:, 2:3]
-    zs = torch.where(z.abs() > 1e-6, z, torch.full_like(z, 1e-6))
+    in_front = z[:, 0] > 1e-6
+    zs = torch.where(in_front[:, None], z, torch.ones_like(z))
     ud, vd = distort_normalized(xc[:, 0] / zs[:, 0], xc[:, 1] / zs[:, 0], *k_from[4:9])
     u = torch.stack([ud, vd], -1) * k_from[:2] + k_from[2:4]  # host pixel
+    with torch.no_grad():
+        kd = k_to.detach()
+        xn = unproject_pixels(u.detach(), kd, iterations=ANCHOR_UNDISTORT_ITERS)
+        ru, rv = distort_normalized(xn[:, 0], xn[:, 1], *kd[4:9])
+        back = torch.stack([ru, rv], -1) * kd[:2] + kd[2:4]
+        ok = in_front & torch.isfinite(back).all(-1) & ((back - u.detach()).abs().amax(-1) < 1e-2)
+    u = torch.where(ok[:, None], u, k_to[2:4].detach().expand_as(u))
     xn = unproject_pixels(u, k_to, iterations=ANCHOR_UNDISTORT_ITERS)
-    xc1 = torch.cat([xn * z, z], -1)
+    zc = torch.where(ok[:, None], z, torch.ones_like(z))
+    xc1 = torch.cat([xn * zc, zc], -1)
     R1, t1 = T_to[:, :3, :3], T_to[:, :3, 3]
-    return torch.einsum("nji,nj->ni", R1, xc1 - t1)
+    moved = torch.einsum("nji,nj->ni", R1, xc1 - t1)
+    return torch.where(ok[:, None], moved, X)
 
 
 def _check_prior(prior: WindowPrior) -> tuple[int, int, int]:
