@@ -102,6 +102,7 @@ class BASettings:
     lr_opacities: float = 5e-2
     lr_colors: float = 2.5e-3
     lr_pose: float = 1e-3
+    pose_translation_scale: float = 1.0  # translation step = lr_pose x this (scene units)
     lr_focal: float = 1e-3  # on log focal
     lr_pp: float = 1e-1  # on the principal point (px)
     lr_dist: float = 2e-3  # on rho
