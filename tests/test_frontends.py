@@ -99,6 +99,22 @@ def test_ground_truth_frontend_perturbation(orbit_seq):
     assert not np.allclose(other.cam_from_world[1], make_window_local(prior.cam_from_world[1:])[1])
 
 
+def test_ground_truth_frontend_fixed_pose_noise(orbit_seq):
+    """pose_noise="fixed": every pose but the first is off by exactly rot_noise_deg (random axis)
+    and trans_noise (random direction)."""
+    p = PriorPerturbation(rot_noise_deg=2.0, trans_noise=0.02, seed=1, pose_noise="fixed")
+    prior = GroundTruthFrontend(orbit_seq, p).infer(orbit_seq.frames(), orbit_seq.images)
+    gt = make_window_local(orbit_seq.cam_from_world)
+    T = prior.cam_from_world
+    np.testing.assert_array_equal(T[0], np.eye(4))
+    for i in range(1, len(T)):
+        assert _rot_err_deg(gt[i, :3, :3], T[i, :3, :3]) == pytest.approx(2.0, abs=1e-6)
+        dR = T[i, :3, :3] @ gt[i, :3, :3].T
+        assert np.linalg.norm(T[i, :3, 3] - dR @ gt[i, :3, 3]) == pytest.approx(0.02, abs=1e-9)
+    with pytest.raises(ValueError):
+        PriorPerturbation(pose_noise="uniform")
+
+
 # --------------------------------------------------------------------------- COLMAP
 @pytest.mark.slow
 def test_colmap_frontend_on_synthetic_orbit(orbit_seq):

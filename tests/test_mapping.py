@@ -340,16 +340,19 @@ def test_nan_parameter_is_reverted():
 # ---------------------------------------------------------------------------
 # Prior errors as a feed-forward network makes them (issue 4): focal +8 %, principal point off by
 # 3 % of the image size, zero distortion while the truth has k1 = -0.25, k2 = 0.08, p1 = 0.001;
-# 2 deg / 2 cm pose noise; depth with a 5 % scale error and 2 % per-pixel noise.
-SYN_W, SYN_H, SYN_FRAMES = 64, 48, 6
+# every pose but the first off by 2 deg (random axis) and 2 cm (random direction); depth with a
+# 5 % scale error and 2 % per-pixel noise.
+# 160x120: at 64x48 a 2 cm camera-centre error at 3 m depth is a fraction of a pixel of parallax,
+# so BA corrects the rotations but not the centres (ATE 1.53 -> 1.88 cm measured).
+SYN_W, SYN_H, SYN_FRAMES = 160, 120, 8
 # CPU-sized BA: fewer iterations than the paper's 550, so the focal and distortion learning rates
-# are raised; no densification (too few iterations for its statistics). At 64x48 with stride 4
-# the paper's initial scale (0.1 x the nearest-neighbour distance) leaves ~60 % of every image
-# uncovered, and the photometric loss then rewards a larger focal length (bigger footprints);
-# 0.3 covers the images from the start. anchor_gaussians: each Gaussian keeps its host pixel and
-# depth when the calibration or its host pose changes (without it every frame's own Gaussians pin
-# the calibration to the prior: 3.96 -> 3.93 px).
-SYN_SETTINGS = dict(iterations=40, init_stride=4, densify_every=0, lr_focal=5e-3, lr_pp=0.1, lr_dist=5e-3,
+# are raised; no densification (too few iterations for its statistics). At stride 4 the paper's
+# initial scale (0.1 x the nearest-neighbour distance) leaves much of every image uncovered, and
+# the photometric loss then rewards a larger focal length (bigger footprints); 0.3 covers the
+# images from the start. anchor_gaussians: each Gaussian keeps its host pixel and depth when the
+# calibration or its host pose changes (without it every frame's own Gaussians pin the
+# calibration to the prior).
+SYN_SETTINGS = dict(iterations=150, init_stride=4, densify_every=0, lr_focal=5e-3, lr_pp=0.1, lr_dist=5e-3,
                     init_scale_factor=0.3, anchor_gaussians=True)
 
 
@@ -360,7 +363,7 @@ def synthetic_window():
 
     seq = make_sequence(SYN_FRAMES, SYN_W, SYN_H, trajectory="orbit")
     pert = PriorPerturbation(focal_scale=1.08, pp_offset_frac=0.03, rot_noise_deg=2.0, trans_noise=0.02,
-                             depth_scale_err=0.05, depth_noise=0.02, seed=1)
+                             depth_scale_err=0.05, depth_noise=0.02, seed=1, pose_noise="fixed")
     prior = GroundTruthFrontend(seq, pert).infer(seq.frames(), seq.images)
     return seq, prior
 
@@ -391,6 +394,7 @@ def test_ba_recovers_calibration_and_poses(synthetic_window):
     print(f"projection error {e0:.2f} -> {e1:.2f} px, ATE {a0 * 100:.2f} -> {a1 * 100:.2f} cm, "
           f"{res.timings['iterations_per_s']:.2f} it/s, camera {res.camera}")
     assert e1 <= 0.4 * e0, (e0, e1)  # >= 60 % lower
+    assert a1 <= 0.6 * a0, (a0, a1)  # >= 40 % lower
     # bookkeeping of the result
     assert len(calls) == SYN_SETTINGS["iterations"] and res.index == 3 and res.status == "ok"
     np.testing.assert_array_equal(res.cam_from_world[0], np.eye(4))  # the first pose is fixed
@@ -404,8 +408,6 @@ def test_ba_recovers_calibration_and_poses(synthetic_window):
     assert int(obs.max()) <= SYN_FRAMES and float((obs > 0).float().mean()) > 0.9
     assert res.loss_history[-1] < 0.5 * res.loss_history[0]
     assert res.timings["iterations"] == SYN_SETTINGS["iterations"] and res.timings["iterations_per_s"] > 0
-    if a1 > 0.6 * a0:  # issue 4 also asks for >= 40 % lower ATE: not reached yet (see the mapping report)
-        pytest.xfail(f"known gap (issue 4): window ATE {a0 * 100:.2f} -> {a1 * 100:.2f} cm is not >= 40 % lower")
 
 
 def test_ba_with_frozen_calibration_keeps_projection_error(synthetic_window):
@@ -423,14 +425,16 @@ def test_ba_with_frozen_calibration_keeps_projection_error(synthetic_window):
 
 
 @pytest.mark.slow
-def test_ba_calibration_converges_from_consistent_structure(synthetic_window):
+def test_ba_calibration_converges_from_consistent_structure():
     """With Gaussians placed through the true camera and exact poses, the calibration started at
     the perturbed prior (focal +8 %, principal point +3 %, no distortion) returns to the truth:
     the calibration gradients, their parameterisation and learning rates work inside the BA."""
     from colmap_vggtgs.frontend.synthetic import GroundTruthFrontend
     from colmap_vggtgs.mapping.ba import SubmapBA
+    from colmap_vggtgs.synthetic import make_sequence
 
-    seq, _ = synthetic_window
+    W, H = 64, 48  # small: this checks the calibration gradients, not observability
+    seq = make_sequence(6, W, H, trajectory="orbit")
     prior = GroundTruthFrontend(seq).infer(seq.frames(), seq.images)
     prior.camera = seq.camera
     # the Gaussians stay where they are (no anchoring to the perturbed calibration)
@@ -438,7 +442,7 @@ def test_ba_calibration_converges_from_consistent_structure(synthetic_window):
                                        "anchor_gaussians": False}), "cpu")
     with torch.no_grad():
         ba.calib.log_f += math.log(1.08)
-        ba.calib.pp += torch.tensor([0.03 * SYN_W, 0.03 * SYN_H])
+        ba.calib.pp += torch.tensor([0.03 * W, 0.03 * H])
         ba.calib.rho_k.zero_()
         ba.calib.rho_p.zero_()
     e0 = _proj_err(ba.camera(), seq)

@@ -14,7 +14,9 @@ Perturbation model (:class:`PriorPerturbation`), per window:
   ``1 + depth_noise * N(0, 1)`` (clipped at 0.5);
 * poses (all but the window's first frame, which stays the identity): a left
   rotation about a random axis by ``N(0, rot_noise_deg)`` degrees and a translation
-  offset ``N(0, trans_noise)`` per axis (window units after ``window_scale``).
+  offset ``N(0, trans_noise)`` per axis (window units after ``window_scale``); with
+  ``pose_noise="fixed"`` exactly ``rot_noise_deg`` degrees and a ``trans_noise`` offset in a
+  random direction (every frame off by the stated amount, no outliers).
 
 Noise is drawn from ``numpy.random.default_rng((seed, first frame index))``, so
 each window's noise is deterministic and different windows differ.
@@ -43,6 +45,7 @@ class PriorPerturbation:
     depth_scale_err: float = 0.0  # depth multiplied by 1 + this relative to the poses (e.g. 0.05)
     depth_noise: float = 0.0  # per-pixel relative depth noise std
     window_scale: float = 1.0  # unit of the window (translations and depth multiplied by it)
+    pose_noise: str = "gaussian"  # "gaussian": the std above; "fixed": every frame off by exactly that much
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -50,14 +53,16 @@ class PriorPerturbation:
             raise ValueError("focal_scale and window_scale must be > 0")
         if min(self.rot_noise_deg, self.trans_noise, self.depth_noise) < 0:
             raise ValueError("noise levels must be >= 0")
+        if self.pose_noise not in ("gaussian", "fixed"):
+            raise ValueError(f"pose_noise must be 'gaussian' or 'fixed', got {self.pose_noise!r}")
         if self.depth_scale_err <= -1:
             raise ValueError("depth_scale_err must be > -1")
 
 
-def _random_rotation(rng: np.random.Generator, std_deg: float) -> np.ndarray:
+def _random_rotation(rng: np.random.Generator, std_deg: float, fixed: bool = False) -> np.ndarray:
     axis = rng.normal(size=3)
     axis /= np.linalg.norm(axis)
-    angle = np.radians(rng.normal() * std_deg)
+    angle = np.radians(std_deg if fixed else rng.normal() * std_deg)
     Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     return np.eye(3) + np.sin(angle) * Kx + (1 - np.cos(angle)) * Kx @ Kx
 
@@ -92,11 +97,12 @@ class GroundTruthFrontend:
         T[:, :3, 3] *= p.window_scale
         for i in range(1, S):
             if p.rot_noise_deg > 0:
-                dR = _random_rotation(rng, p.rot_noise_deg)
+                dR = _random_rotation(rng, p.rot_noise_deg, fixed=p.pose_noise == "fixed")
                 T[i, :3, :3] = dR @ T[i, :3, :3]
                 T[i, :3, 3] = dR @ T[i, :3, 3]
             if p.trans_noise > 0:
-                T[i, :3, 3] += rng.normal(scale=p.trans_noise, size=3)
+                d = rng.normal(size=3)
+                T[i, :3, 3] += (d / np.linalg.norm(d) if p.pose_noise == "fixed" else d) * p.trans_noise
 
         cam = seq.camera
         K = np.array([[cam.fx * p.focal_scale, 0, cam.cx + p.pp_offset_frac * W],
