@@ -84,6 +84,7 @@ class BASettings:
     lambda_depth: float = 0.3  # depth-prior weight
     lambda_iso: float = 10.0  # isotropy weight
     tau_depth: float = 0.03  # relative-depth dead zone
+    depth_huber: float = 1.0  # Huber joint of the depth residual (relative units; 0: the paper's plain square, unbounded)
     c_max: float = 5.0  # cap of the median-normalised confidence
     eps: float = 1e-6  # numerical stabiliser of the depth term
     black_threshold: float = 0.02  # pixels darker than this in every channel are border, not image
@@ -127,6 +128,7 @@ class BASettings:
     def validate(self) -> None:
         _check(self.iterations >= 0, "ba.iterations must be >= 0")
         _check(0.0 <= self.lambda_dssim <= 1.0, "ba.lambda_dssim must be in [0, 1]")
+        _check(self.depth_huber >= 0, "ba.depth_huber must be >= 0 (0: plain square)")
         _check(self.init_stride >= 1, "ba.init_stride must be >= 1")
         _check(self.init_scale_factor > 0, "ba.init_scale_factor must be > 0")
         _check(self.s_k > 0 and self.s_p > 0, "ba.s_k and ba.s_p must be > 0")

@@ -56,6 +56,21 @@ def test_depth_loss_dead_zone():
     assert float(terms.loss) == pytest.approx(0.07 ** 2 * 4 / (4 + 1e-6), rel=1e-4)
 
 
+def test_depth_loss_huber_bounds_outlier_pixels():
+    """With huber = 1 a far-off rendered depth (a stray Gaussian: 50x the prior) costs
+    2 r - 1 instead of r^2 and its gradient stays 2, while residuals below the joint are the
+    paper's squares exactly."""
+    Dp = torch.ones(1, 1, 2)
+    Dh = torch.tensor([[[1.53, 50.03]]], requires_grad=True)  # r = 0.5 and 49
+    C, A = torch.ones_like(Dp), torch.ones_like(Dp)
+    plain = float(depth_loss(Dh, A, Dp, C, 0.03, 1e-6).loss)
+    assert plain == pytest.approx((0.5 ** 2 + 49 ** 2) / 2, rel=1e-4)
+    loss = depth_loss(Dh, A, Dp, C, 0.03, 1e-6, huber=1.0).loss
+    assert float(loss) == pytest.approx((0.5 ** 2 + (2 * 49 - 1)) / 2, rel=1e-4)
+    loss.backward()
+    torch.testing.assert_close(Dh.grad, torch.tensor([[[0.5, 1.0]]]), rtol=1e-4, atol=1e-6)  # 2 r / 2, 2 / 2
+
+
 def test_confidence_is_median_normalised_and_clipped():
     conf = torch.ones(1, 2, 5)
     conf[0, 0, 0] = 100.0  # an overconfident outlier

@@ -243,7 +243,7 @@ class SubmapBA:
         observed = apply_exposure(self.images[views], a[views], b[views])  # paper: I' = exp(a) I + b
         l_rgb = rgb_loss(out.rgb, observed, self.image_mask[views], s.lambda_dssim)
         l_depth = depth_loss(out.depth, out.alpha, self.prior_depth[views], self.conf_tilde[views],
-                             s.tau_depth, s.eps).loss
+                             s.tau_depth, s.eps, s.depth_huber).loss
         l_iso = iso_loss(self.params["log_scales"])
         loss = l_rgb + s.lambda_depth * l_depth + s.lambda_iso * l_iso
         terms = LossTerms(float(loss.detach()), float(l_rgb.detach()), float(l_depth.detach()),

@@ -142,14 +142,21 @@ class DepthLossTerms:
 
 
 def depth_loss(rendered_depth: torch.Tensor, rendered_alpha: torch.Tensor, prior_depth: torch.Tensor,
-               conf_tilde: torch.Tensor, tau_depth: float, eps: float) -> DepthLossTerms:
-    """L_depth for [C, H, W] rendered expected depth D_hat, alpha A_hat, prior D and C~."""
+               conf_tilde: torch.Tensor, tau_depth: float, eps: float, huber: float = 0.0) -> DepthLossTerms:
+    """L_depth for [C, H, W] rendered expected depth D_hat, alpha A_hat, prior D and C~.
+
+    ``huber`` > 0 replaces ``r^2`` by the Huber function ``2 huber r - huber^2`` where
+    ``r > huber`` (same value and slope at the joint); 0 is the paper's plain square.
+    """
     valid = (prior_depth > eps) & (rendered_depth > eps) & (rendered_alpha > 0)
     rel = (rendered_depth - prior_depth).abs() / prior_depth.clamp(min=eps)
     r = torch.relu(rel - tau_depth)
     w = torch.where(valid, conf_tilde, torch.zeros_like(conf_tilde))
+    sq = r * r
+    if huber > 0:
+        sq = torch.where(r <= huber, sq, 2 * huber * r - huber * huber)
     # where() keeps NaNs of invalid pixels (e.g. D_hat = 0/0) out of the sum and its gradient
-    r2 = torch.where(valid, r * r, torch.zeros_like(r))
+    r2 = torch.where(valid, sq, torch.zeros_like(r))
     loss = (w * r2).sum() / (w.sum() + eps)
     return DepthLossTerms(loss, valid)
 
