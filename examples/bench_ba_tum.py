@@ -104,6 +104,8 @@ def main(argv=None) -> int:
     ap.add_argument("--views-per-iter", type=int, default=0)
     ap.add_argument("--backend", default="auto", help="renderer backend: auto | gsplat | torch")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="any other BASettings field, e.g. --set anchor_gaussians=true (repeatable)")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -157,8 +159,16 @@ def main(argv=None) -> int:
                         cam_from_world=T, K=np.repeat(guess.K()[None], S, 0), depth=depth.astype(np.float32),
                         confidence=None, valid=valid, camera=guess, source=f"tum-depth+{args.poses}")
 
-    settings = BASettings(iterations=args.iterations, views_per_iter=args.views_per_iter,
-                          render_backend=args.backend)
+    import yaml
+
+    extra = {}
+    for item in args.set:
+        key, sep, raw = item.partition("=")
+        if not sep or not hasattr(BASettings, key):
+            sys.exit(f"error: --set expects a BASettings KEY=VALUE, got {item!r}")
+        extra[key] = yaml.safe_load(raw)
+    settings = BASettings(**{"iterations": args.iterations, "views_per_iter": args.views_per_iter,
+                             "render_backend": args.backend, **extra})
     with tqdm(total=args.iterations, desc="BA", unit="it", disable=None) as bar:
         res = run_submap_ba(prior, settings, device, progress=bar.update)
 
