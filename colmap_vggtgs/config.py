@@ -203,9 +203,9 @@ class PoseGraphSettings:
 class TrackingSettings:
     enabled: bool = True  # estimate every non-keyframe's pose (else interpolate)
     iterations: int = 90  # SE(3) refinement iterations per frame
-    lr_pose: float = 2e-3  # Adam step on the rotation (rad)
-    lr_translation: float = 1e-3  # Adam step on the translation, as a fraction of the median rendered depth
-    pyramid_levels: int = 2  # coarse-to-fine: iterations split over this many resolutions (factor 2)
+    lr_pose: float = 4e-3  # Adam step on the rotation (rad)
+    lr_translation: float = 3e-3  # Adam step on the translation, as a fraction of the median rendered depth
+    pyramid_levels: int = 1  # coarse-to-fine: iterations split over this many resolutions (factor 2; 1: full resolution only)
     optimizer: str = "adam"  # adam (iterations = steps) | lbfgs (iterations = function evaluations)
     lr_final_factor: float = 0.1  # learning rates decay exponentially to this fraction
     batch_size: int = 16  # frames per render call

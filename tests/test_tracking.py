@@ -135,10 +135,13 @@ def _tracking_scenario(device):
     return seq, sm, targets, T_sub
 
 
-@pytest.mark.gpu
 @pytest.mark.slow
-def test_refine_recovers_perturbed_poses_gpu():
-    device = torch.device("cuda")
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.gpu)])
+def test_refine_recovers_perturbed_poses(device):
+    """~2 deg / ~2 cm perturbations of 9 frames come back to < 0.25 deg / < 5 mm (3 m depth) in
+    the default 90 iterations. (With the earlier defaults, lr 2e-3 / 1e-3 and a two-level
+    pyramid, they stalled at 0.3 deg / 1.8 cm: rotation and translation trade off in the valley.)"""
+    device = torch.device(device)
     seq, sm, targets, T_sub = _tracking_scenario(device)
     test = [1, 2, 3, 5, 6, 7, 9, 10, 11]
     T_gt = T_sub[test]
@@ -151,14 +154,14 @@ def test_refine_recovers_perturbed_poses_gpu():
         r0, t0 = pose_errors(T_init[k].numpy(), T_gt[k])
         r1, t1 = pose_errors(T[k].cpu().numpy(), T_gt[k])
         assert r0 > 0.5 or t0 > 0.01  # the perturbation is real
-        assert r1 < 0.5 and t1 < 0.01, (k, r1, t1)
+        assert r1 < 0.25 and t1 < 0.005, (k, r1, t1)
     assert (l1 < l0).all()
 
 
-@pytest.mark.gpu
 @pytest.mark.slow
-def test_track_frames_end_to_end_gpu():
-    device = torch.device("cuda")
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.gpu)])
+def test_track_frames_end_to_end(device):
+    device = torch.device(device)
     seq, sm, targets, T_sub = _tracking_scenario(device)
     G = [Sim3(1.3, np.eye(3), np.array([0.2, 0.0, 0.1]))]
     out = track_frames(seq.frames(), lambda f: targets[f.index], None, [sm], G, TrackingSettings(), device)
