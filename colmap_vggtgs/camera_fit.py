@@ -2,8 +2,8 @@
 
 Each submap refines its own copy of the shared calibration. The exported model
 has one camera, so :func:`consensus_camera` picks the submap camera that agrees
-best with all others (the medoid under the mean projection difference on a
-41x31 grid, robust to a badly observed window), and :func:`refit_camera` refits
+best with all others (the medoid under the median symmetric projection difference on a
+41x31 grid, robust to a minority of badly observed windows), and :func:`refit_camera` refits
 it with a parameter held at zero (k3 for COLMAP's OPENCV model) by least squares
 on the projections of rays across the whole image, so the exported camera maps
 rays to the same pixels as the refined one.
@@ -40,18 +40,26 @@ def projection_difference(a: Camera, b: Camera) -> float:
 
 
 def consensus_camera(cameras: Sequence[Camera]) -> Camera:
-    """The medoid of the submap cameras (all at the same size)."""
+    """The medoid of the submap cameras (all at the same size).
+
+    The distance between two cameras is the symmetric projection difference (a's grid rays
+    through b plus b's through a: one direction alone lets a narrow-field camera look close to
+    every other, as its rays all lie near the axis), and each camera's cost is the median of
+    its distances to the others, so that a minority of badly observed windows cannot pick it.
+    """
     if len(cameras) == 1:
         return cameras[0]
     n = len(cameras)
-    cost = np.zeros((n, n))
+    d = np.zeros((n, n))
     for i in range(n):
         for j in range(n):
             if i != j:
-                cost[i, j] = projection_difference(cameras[i], cameras[j])
-    best = int(np.argmin(cost.sum(1)))
-    log.info("shared camera: submap %d's calibration agrees best with the others (mean %.2f px)",
-             best, cost[best].sum() / max(n - 1, 1))
+                d[i, j] = projection_difference(cameras[i], cameras[j])
+    sym = d + d.T
+    cost = np.array([np.median(np.delete(sym[i], i)) for i in range(n)])
+    best = int(np.argmin(cost))
+    log.info("shared camera: submap %d's calibration agrees best with the others (median symmetric "
+             "difference %.2f px)", best, cost[best])
     return cameras[best]
 
 
