@@ -129,6 +129,7 @@ class BASettings:
         _check(self.iterations >= 0, "ba.iterations must be >= 0")
         _check(0.0 <= self.lambda_dssim <= 1.0, "ba.lambda_dssim must be in [0, 1]")
         _check(self.depth_huber >= 0, "ba.depth_huber must be >= 0 (0: plain square)")
+        _check(self.pose_translation_scale > 0, "ba.pose_translation_scale must be > 0")
         _check(self.init_stride >= 1, "ba.init_stride must be >= 1")
         _check(self.init_scale_factor > 0, "ba.init_scale_factor must be > 0")
         _check(self.s_k > 0 and self.s_p > 0, "ba.s_k and ba.s_p must be > 0")
