@@ -399,8 +399,8 @@ def _carry_means(X: torch.Tensor, k_from: torch.Tensor, T_from: torch.Tensor, k_
     Points that cannot be carried keep their position (and get no anchoring derivative): behind
     their host camera, or at a host pixel whose undistortion under ``k_to`` does not converge
     (outside the distortion model's monotonic field of view). The undistortion is first run
-    without gradients to find them, and the differentiable pass sees a harmless pixel in their
-    place, so no NaN reaches the calibration or pose gradients through them.
+    without gradients to find them; when gradients are needed it runs once more, seeing a
+    harmless pixel in their place, so no NaN reaches the calibration or pose gradients.
     """
     from ..camera import distort_normalized, unproject_pixels
 
@@ -417,8 +417,10 @@ def _carry_means(X: torch.Tensor, k_from: torch.Tensor, T_from: torch.Tensor, k_
         ru, rv = distort_normalized(xn[:, 0], xn[:, 1], *kd[4:9])
         back = torch.stack([ru, rv], -1) * kd[:2] + kd[2:4]
         ok = in_front & torch.isfinite(back).all(-1) & ((back - u.detach()).abs().amax(-1) < 1e-2)
-    u = torch.where(ok[:, None], u, k_to[2:4].detach().expand_as(u))
-    xn = unproject_pixels(u, k_to, iterations=ANCHOR_UNDISTORT_ITERS)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (X, k_from, T_from, k_to, T_to)):
+        # the differentiable pass, with a harmless pixel in place of the uncarriable ones
+        u = torch.where(ok[:, None], u, k_to[2:4].detach().expand_as(u))
+        xn = unproject_pixels(u, k_to, iterations=ANCHOR_UNDISTORT_ITERS)
     zc = torch.where(ok[:, None], z, torch.ones_like(z))
     xc1 = torch.cat([xn * zc, zc], -1)
     R1, t1 = T_to[:, :3, :3], T_to[:, :3, 3]
