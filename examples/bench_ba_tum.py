@@ -32,7 +32,6 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "tum_fr1_rpy"
-TUM_FR1 = dict(fx=517.3, fy=516.5, cx=318.6, cy=255.3, k1=0.2624, k2=-0.9531, k3=1.1633, p1=-0.0054, p2=0.0026)
 
 
 def projection_error(est, gt) -> float:
@@ -118,6 +117,7 @@ def main(argv=None) -> int:
     from colmap_vggtgs.camera import Camera
     from colmap_vggtgs.config import BASettings
     from colmap_vggtgs.frontend.base import make_window_local
+    from colmap_vggtgs.io.tum import TUM_FR1_FACTORY
     from colmap_vggtgs.geometry import se3_inverse
     from colmap_vggtgs.mapping import run_submap_ba
     from colmap_vggtgs.mapping.losses import apply_exposure, valid_image_mask
@@ -130,7 +130,7 @@ def main(argv=None) -> int:
     indices = [int(x) for x in args.frames.split(",")] if args.frames else None
     frames, images, depth, gt_wfc = load_window(args.data, indices, args.first, args.count, args.size)
     S, H, W = depth.shape
-    gt_cam = Camera(640, 480, **TUM_FR1).scaled(W, H)
+    gt_cam = TUM_FR1_FACTORY.scaled(W, H)
     guess = Camera(640, 480, args.focal_guess, args.focal_guess, 319.5, 239.5).scaled(W, H)
     valid = depth > 1e-8
 

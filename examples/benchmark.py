@@ -49,9 +49,6 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "tum_fr1_rpy"
-# TUM freiburg1 colour camera, OpenCV model and pixel convention, at 640x480 (data README).
-TUM_FR1 = dict(fx=517.3, fy=516.5, cx=318.6, cy=255.3, k1=0.2624, k2=-0.9531, k3=1.1633, p1=-0.0054, p2=0.0026)
-
 # Stages whose time is the frontend's prior inference (excluded from the backend FPS).
 FRONTEND_STAGES = ("frontend", "frontend_init")
 
@@ -127,12 +124,11 @@ def main(argv: list[str] | None = None) -> int:
     logging.getLogger("colmap_vggtgs").setLevel(logging.INFO)
 
     import torch
-
-    from colmap_vggtgs.camera import Camera
     import yaml
 
     from colmap_vggtgs.config import Settings
     from colmap_vggtgs.eval.evaluate import evaluate
+    from colmap_vggtgs.io.tum import TUM_FR1_FACTORY
     from colmap_vggtgs.pipeline import reconstruct
 
     work = Path(tempfile.mkdtemp(prefix="cvgs_bench_")) if args.out is None else args.out.parent
@@ -165,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
 
     gt_calib = None
     if args.gt_calib == "tum-fr1" or (args.gt_calib == "auto" and "fr1" in str(args.data).lower()):
-        gt_calib = Camera(640, 480, **TUM_FR1)
+        gt_calib = TUM_FR1_FACTORY
     metrics = {}
     if gt is not None:
         metrics = evaluate(out, gt, gt_calib=gt_calib, write=True, echo=False)

@@ -7,6 +7,7 @@ import numpy as np
 from colmap_vggtgs.camera import Camera
 from colmap_vggtgs.camera_fit import consensus_camera, projection_difference
 from colmap_vggtgs.eval.calibration import calibration_errors
+from colmap_vggtgs.io.tum import TUM_FR1_FACTORY
 
 # The six submap cameras of a CPU run on the first 300 frames of TUM fr1/rpy (320x240): two
 # windows of near-pure rotation gave 169 px and 1175 px, the others 259-307 px.
@@ -18,8 +19,7 @@ FR1_SUBMAPS = [
     (279.65, 278.81, 160.11, 120.07, 0.0558, 0.0217, -0.0192, 0.0004, 0.0028),
     (307.40, 328.44, 159.80, 119.73, 0.1258, 0.0391, -0.0558, 0.0005, 0.0011),
 ]
-# TUM fr1 factory calibration at 320x240 (OpenCV convention)
-FR1_FACTORY = Camera(320, 240, 258.65, 258.25, 159.05, 127.4, 0.2624, -0.9531, 1.1633, -0.0054, 0.0026)
+FR1_FACTORY = TUM_FR1_FACTORY.scaled(320, 240)
 
 
 def test_consensus_ignores_a_narrow_field_outlier():

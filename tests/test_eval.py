@@ -15,9 +15,9 @@ from colmap_vggtgs.errors import EvaluationError
 from colmap_vggtgs.eval import associate, calibration_errors, evaluate, evaluate_trajectory, grid_pixels
 from colmap_vggtgs.eval.calibration import camera_from_calibration_dict, read_estimated_camera
 from colmap_vggtgs.geometry import Sim3, so3_exp
-from colmap_vggtgs.io.tum import read_tum, write_tum
+from colmap_vggtgs.io.tum import TUM_FR1_FACTORY, read_tum, write_tum
 
-TUM_FR1 = Camera(640, 480, 517.3, 516.5, 318.6, 255.3, k1=0.2624, k2=-0.9531, k3=1.1633, p1=-0.0054, p2=0.0026)
+TUM_FR1 = TUM_FR1_FACTORY
 
 
 def _rot(rng, scale=1.0):

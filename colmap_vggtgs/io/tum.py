@@ -10,7 +10,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ..camera import Camera
 from ..errors import InputError
+
+# The factory calibration of the TUM RGB-D Freiburg 1 colour camera (the dataset's
+# "calibrated" intrinsics, fr1/*), 640x480, OpenCV pixel convention.
+TUM_FR1_FACTORY = Camera(640, 480, 517.3, 516.5, 318.6, 255.3, k1=0.2624, k2=-0.9531, k3=1.1633,
+                         p1=-0.0054, p2=0.0026)
 
 
 def quat_xyzw_to_rotmat(q: np.ndarray) -> np.ndarray:
