@@ -121,16 +121,10 @@ def _settings_from_args(args):
             put("export", "per_submap_cameras", True)
         if args.no_undistorted:
             put("export", "undistorted", False)
-    for item in args.set:
-        key, sep, raw = item.partition("=")
-        if not sep or "." not in key:
-            from colmap_vggtgs.errors import ConfigError
+    from colmap_vggtgs.config import parse_set_items
 
-            raise ConfigError(f"--set expects SECTION.KEY=VALUE, got {item!r}")
-        import yaml
-
-        section, _, name = key.partition(".")
-        ov.setdefault(section, {})[name] = yaml.safe_load(raw)
+    for section, values in parse_set_items(args.set).items():
+        ov.setdefault(section, {}).update(values)
     user_keys = {(sec, k) for sec, v in ov.items() if isinstance(v, dict) for k in v} | config_keys
     return s.merged(ov), user_keys
 

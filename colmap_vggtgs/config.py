@@ -331,6 +331,29 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+def parse_set_items(items, default_section: Optional[str] = None) -> dict[str, dict[str, Any]]:
+    """``--set SECTION.KEY=VALUE`` strings (VALUE read as YAML) -> ``{section: {key: value}}``.
+
+    ``default_section``: the section of items written as plain ``KEY=VALUE``.
+    Raises ConfigError on an item without ``=`` or without a section.
+    """
+    import yaml
+
+    out: dict[str, dict[str, Any]] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if "." not in key and default_section:
+            key = f"{default_section}.{key}"
+        if not sep or "." not in key:
+            raise ConfigError(f"--set expects SECTION.KEY=VALUE, got {item!r}")
+        section, _, name = key.partition(".")
+        try:
+            out.setdefault(section, {})[name] = yaml.safe_load(raw)
+        except yaml.YAMLError as e:
+            raise ConfigError(f"--set {item!r}: the value is not valid YAML ({e})") from e
+    return out
+
+
 def _check(cond: bool, msg: str) -> None:
     if not cond:
         raise ConfigError(msg)

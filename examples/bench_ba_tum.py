@@ -159,14 +159,17 @@ def main(argv=None) -> int:
                         cam_from_world=T, K=np.repeat(guess.K()[None], S, 0), depth=depth.astype(np.float32),
                         confidence=None, valid=valid, camera=guess, source=f"tum-depth+{args.poses}")
 
-    import yaml
+    from colmap_vggtgs.config import parse_set_items
+    from colmap_vggtgs.errors import ConfigError
 
-    extra = {}
-    for item in args.set:
-        key, sep, raw = item.partition("=")
-        if not sep or not hasattr(BASettings, key):
-            sys.exit(f"error: --set expects a BASettings KEY=VALUE, got {item!r}")
-        extra[key] = yaml.safe_load(raw)
+    try:
+        sets = parse_set_items(args.set, default_section="ba")
+    except ConfigError as e:
+        sys.exit(f"error: {e}")
+    extra = sets.pop("ba", {})
+    bad = [k for k in extra if not hasattr(BASettings, k)] + [f"{sec}.*" for sec in sets]
+    if bad:
+        sys.exit(f"error: --set takes BASettings fields only, got {', '.join(bad)}")
     settings = BASettings(**{"iterations": args.iterations, "views_per_iter": args.views_per_iter,
                              "render_backend": args.backend, **extra})
     with tqdm(total=args.iterations, desc="BA", unit="it", disable=None) as bar:

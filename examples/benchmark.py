@@ -49,6 +49,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "tum_fr1_rpy"
+
 # Stages whose time is the frontend's prior inference (excluded from the backend FPS).
 FRONTEND_STAGES = ("frontend", "frontend_init")
 
@@ -124,9 +125,9 @@ def main(argv: list[str] | None = None) -> int:
     logging.getLogger("colmap_vggtgs").setLevel(logging.INFO)
 
     import torch
-    import yaml
 
-    from colmap_vggtgs.config import Settings
+    from colmap_vggtgs.config import Settings, parse_set_items
+    from colmap_vggtgs.errors import ConfigError
     from colmap_vggtgs.eval.evaluate import evaluate
     from colmap_vggtgs.io.tum import TUM_FR1_FACTORY
     from colmap_vggtgs.pipeline import reconstruct
@@ -137,12 +138,11 @@ def main(argv: list[str] | None = None) -> int:
     n_frames = sum(1 for p in images.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
     overrides: dict = {"device": args.device,
                        "frontend": {"kind": "vggt" if args.frontend.startswith("vggt") else "colmap"}}
-    for item in args.set:
-        key, sep, raw = item.partition("=")
-        if not sep or "." not in key:
-            sys.exit(f"error: --set expects SECTION.KEY=VALUE, got {item!r}")
-        section, _, name = key.partition(".")
-        overrides.setdefault(section, {})[name] = yaml.safe_load(raw)
+    try:
+        for section, values in parse_set_items(args.set).items():
+            overrides.setdefault(section, {}).update(values)
+    except ConfigError as e:
+        sys.exit(f"error: {e}")
     settings = Settings.from_preset(args.preset).merged(overrides)
     user_keys = {(sec, k) for sec, v in overrides.items() if isinstance(v, dict) for k in v}
     dev_name = device_name(args.device)

@@ -68,3 +68,16 @@ def test_cpu_settings_fill_only_what_the_user_left_open(tmp_path):
     assert cpu.input.max_size == CPU_AUTO["input"]["max_size"]
     assert cpu.ba.views_per_iter == CPU_AUTO["ba"]["views_per_iter"]
     assert settings.input.max_size != CPU_AUTO["input"]["max_size"]  # the default is the GPU one
+
+
+def test_parse_set_items():
+    from colmap_vggtgs.config import parse_set_items
+
+    got = parse_set_items(["ba.iterations=77", "ba.lambda_depth=0.5", "device=cuda:1", "input.max_size=320"],
+                          default_section="top")
+    assert got == {"ba": {"iterations": 77, "lambda_depth": 0.5}, "top": {"device": "cuda:1"},
+                   "input": {"max_size": 320}}
+    with pytest.raises(ConfigError, match="SECTION.KEY=VALUE"):
+        parse_set_items(["iterations=3"])
+    with pytest.raises(ConfigError, match="SECTION.KEY=VALUE"):
+        parse_set_items(["ba.iterations"])
