@@ -415,6 +415,11 @@ def _coerce(v, default, key: str):
             raise ConfigError(f"setting {key!r} must be an integer, got {v!r}")
         return int(v)
     if isinstance(default, float):
+        if isinstance(v, str):  # YAML 1.1 (PyYAML) reads "1e-3" (no dot) as a string
+            try:
+                return float(v)
+            except ValueError:
+                pass
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise ConfigError(f"setting {key!r} must be a number, got {v!r}")
         return float(v)

@@ -81,3 +81,13 @@ def test_parse_set_items():
         parse_set_items(["iterations=3"])
     with pytest.raises(ConfigError, match="SECTION.KEY=VALUE"):
         parse_set_items(["ba.iterations"])
+
+
+def test_exponent_without_dot_is_a_number():
+    """PyYAML reads 1e-3 as a string; float settings accept it (--set and config files alike)."""
+    from colmap_vggtgs.config import parse_set_items
+
+    s = Settings().merged(parse_set_items(["ba.lr_pose=1e-3", "ba.lr_pp=2E-2"]))
+    assert s.ba.lr_pose == 1e-3 and s.ba.lr_pp == 2e-2
+    with pytest.raises(ConfigError, match="must be a number"):
+        Settings().merged({"ba": {"lr_pose": "fast"}})
