@@ -103,7 +103,6 @@ class BASettings:
     lr_opacities: float = 5e-2
     lr_colors: float = 2.5e-3
     lr_pose: float = 1e-3
-    pose_translation_scale: float = 1.0  # translation step = lr_pose x this (scene units)
     lr_focal: float = 1e-3  # on log focal
     lr_pp: float = 1e-1  # on the principal point (px)
     lr_dist: float = 2e-3  # on rho
@@ -129,7 +128,6 @@ class BASettings:
         _check(self.iterations >= 0, "ba.iterations must be >= 0")
         _check(0.0 <= self.lambda_dssim <= 1.0, "ba.lambda_dssim must be in [0, 1]")
         _check(self.depth_huber >= 0, "ba.depth_huber must be >= 0 (0: plain square)")
-        _check(self.pose_translation_scale > 0, "ba.pose_translation_scale must be > 0")
         _check(self.init_stride >= 1, "ba.init_stride must be >= 1")
         _check(self.init_scale_factor > 0, "ba.init_scale_factor must be > 0")
         _check(self.s_k > 0 and self.s_p > 0, "ba.s_k and ba.s_p must be > 0")

@@ -35,7 +35,6 @@ def test_presets_and_yaml_round_trip(tmp_path):
     ({"export": {"camera_model": "PINHOLE"}}, "camera_model"),
     ({"ba": 3}, "section"),
     ({"ba": {"depth_huber": -1.0}}, "ba.depth_huber"),
-    ({"ba": {"pose_translation_scale": 0.0}}, "ba.pose_translation_scale"),
 ])
 def test_invalid_settings_are_rejected_with_the_key(override, match):
     with pytest.raises(ConfigError, match=match):

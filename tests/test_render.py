@@ -337,20 +337,3 @@ if __name__ == "__main__":
 
     if sys.argv[1] == "triton-interpreter":
         print(json.dumps(_triton_interpreter_errors(bool(int(sys.argv[2])))))
-
-
-def test_pose_parameters_translation_scale():
-    """translation_scale multiplies the translational part of the twist only."""
-    from colmap_vggtgs.geometry import se3_exp
-    from colmap_vggtgs.render.parameterization import PoseParameters
-
-    T0 = torch.eye(4, dtype=torch.float64).repeat(2, 1, 1)
-    a, b = PoseParameters(T0), PoseParameters(T0, translation_scale=0.25)
-    xi = torch.tensor([[0.0] * 6, [0.4, -0.2, 0.1, 0.01, 0.02, -0.03]], dtype=torch.float64)
-    with torch.no_grad():
-        a.xi.copy_(xi * torch.tensor([0.25, 0.25, 0.25, 1, 1, 1], dtype=torch.float64))
-        b.xi.copy_(xi)
-    torch.testing.assert_close(b(), a(), rtol=0, atol=1e-15)
-    torch.testing.assert_close(b()[1], se3_exp(a.xi[1:])[0] @ T0[1], rtol=0, atol=1e-15)
-    with pytest.raises(ValueError):
-        PoseParameters(T0, translation_scale=0.0)

@@ -109,7 +109,7 @@ class SubmapBA:
                                            optimize_distortion=settings.optimize_distortion,
                                            device=dev)
         T0 = torch.as_tensor(np.asarray(prior.cam_from_world, dtype=np.float64), device=dev)
-        self.poses = PoseParameters(T0, fixed=(0,), translation_scale=settings.pose_translation_scale)
+        self.poses = PoseParameters(T0, fixed=(0,))
         # exposure: frame 0 is fixed at (0, 0) in the stabilised variant
         n_exp = S - 1 if settings.exposure_stabilized else S
         self.exp_a = torch.nn.Parameter(torch.zeros(n_exp, device=dev), requires_grad=settings.optimize_exposure)

@@ -97,13 +97,9 @@ class PoseParameters(nn.Module):
     Args:
         cam_from_world: [C, 4, 4] initial poses (world -> camera, OpenCV axes).
         fixed: indices of poses kept fixed (default: the first, which defines the frame).
-        translation_scale: the twist is ``(translation_scale * xi[:, :3], xi[:, 3:])``, so one
-            optimizer learning rate moves rotations by ``lr`` radians and translations by
-            ``lr * translation_scale`` (scene units) per step.
     """
 
-    def __init__(self, cam_from_world: torch.Tensor, fixed: Sequence[int] = (0,),
-                 translation_scale: float = 1.0) -> None:
+    def __init__(self, cam_from_world: torch.Tensor, fixed: Sequence[int] = (0,)) -> None:
         super().__init__()
         T0 = torch.as_tensor(cam_from_world)
         if T0.ndim != 3 or T0.shape[-2:] != (4, 4):
@@ -119,15 +115,10 @@ class PoseParameters(nn.Module):
             mask[int(i)] = True
         self.register_buffer("fixed_mask", mask)
         self.xi = nn.Parameter(torch.zeros(C, 6, dtype=T0.dtype, device=T0.device))
-        if not translation_scale > 0:
-            raise ValueError(f"translation_scale must be > 0, got {translation_scale}")
-        scale = torch.ones(6, dtype=T0.dtype, device=T0.device)
-        scale[:3] = float(translation_scale)
-        self.register_buffer("twist_scale", scale)
 
     def forward(self) -> torch.Tensor:
         """[C, 4, 4] current ``cam_from_world``."""
-        xi = torch.where(self.fixed_mask[:, None], torch.zeros_like(self.xi), self.xi * self.twist_scale)
+        xi = torch.where(self.fixed_mask[:, None], torch.zeros_like(self.xi), self.xi)
         T = se3_exp(xi) @ self.T0
         return torch.where(self.fixed_mask[:, None, None], self.T0, T)
 
