@@ -322,8 +322,7 @@ def test_nan_loss_reverts_step_and_lowers_lr():
 
     def poisoned(views):
         loss, terms, out = orig(views)
-        terms.total = float("nan")
-        return loss * float("nan"), terms, out
+        return loss * float("nan"), terms * float("nan"), out
 
     ba.compute_loss = poisoned
     ba.step()

@@ -231,7 +231,11 @@ class SubmapBA:
         return torch.as_tensor(np.sort(self.rng.choice(self.S, size=k, replace=False)), device=self.device)
 
     def compute_loss(self, views: torch.Tensor):
-        """Render ``views`` and evaluate the objective. Returns (loss, terms, render output)."""
+        """Render ``views`` and evaluate the objective.
+
+        Returns (loss, terms, render output); ``terms`` is a detached [4] tensor (total, rgb,
+        depth, iso) on the device (see :meth:`LossTerms.of`).
+        """
         from ..render import render
 
         s = self.settings
@@ -246,32 +250,45 @@ class SubmapBA:
                              s.tau_depth, s.eps, s.depth_huber).loss
         l_iso = iso_loss(self.params["log_scales"])
         loss = l_rgb + s.lambda_depth * l_depth + s.lambda_iso * l_iso
-        terms = LossTerms(float(loss.detach()), float(l_rgb.detach()), float(l_depth.detach()),
-                          float(l_iso.detach()))
+        # the terms stay on the device: step() reads them in its one synchronisation
+        terms = torch.stack([loss, l_rgb, l_depth, l_iso]).detach().float()
         return loss, terms, out
 
     def step(self) -> LossTerms:
-        """One optimisation iteration (render, loss, guard, AdamW step, densification)."""
+        """One optimisation iteration (render, loss, guard, AdamW step, densification).
+
+        The guard costs two host-device synchronisations per iteration: one reads the loss
+        terms with the finiteness of the parameters and of every gradient, one checks the
+        parameters after the step (so the next render never sees a non-finite parameter).
+        """
         s = self.settings
         self.iteration += 1
         it = self.iteration
         views = self._select_views()
         self.optimizer.zero_grad(set_to_none=True)
-        loss, terms, out = self.compute_loss(views)
-        if not math.isfinite(terms.total) or not self._params_finite():
+        loss, terms_t, out = self.compute_loss(views)
+        loss.backward()
+        groups = self._groups()
+        with_grad = [(name, p) for name, p, _ in groups if p.grad is not None]
+        flags = [torch.isfinite(p).all() for _, p, _ in groups if p.numel() > 0]
+        flags = [torch.stack(flags).all() if flags else terms_t.new_ones((), dtype=torch.bool)]
+        flags += [torch.isfinite(p.grad).all() for _, p in with_grad]
+        vals = torch.cat([terms_t, torch.stack(flags).float()]).tolist()  # the one read per iteration
+        terms = LossTerms(*vals[:4])
+        if not math.isfinite(terms.total) or vals[4] < 0.5:
             # the previous step led here: restore the state from before it
             what = f"loss {terms.total}" if not math.isfinite(terms.total) else "parameters"
             self._revert(f"non-finite {what} at iteration {it}")
             self._record(terms)
             return terms
-        self._take_snapshot()
-        loss.backward()
-        bad = [name for name, p, _ in self._groups() if p.grad is not None and not torch.isfinite(p.grad).all()]
+        bad = [name for (name, _), ok in zip(with_grad, vals[5:]) if ok < 0.5]
         if bad:
             self.optimizer.zero_grad(set_to_none=True)
             self._lower_lr(f"non-finite gradient of {', '.join(bad)} at iteration {it}; step skipped")
             self._record(terms)
             return terms
+        # finite loss and parameters (checked after the previous step): the state to go back to
+        self._take_snapshot()
         if out.means2d.grad is not None and it <= s.densify_until:
             self.stats.accumulate(out.means2d.grad, out.radii, self.W, self.H)
         before = self._anchor_state()
