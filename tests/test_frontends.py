@@ -159,6 +159,94 @@ def test_colmap_frontend_total_failure_raises():
         ColmapFrontend(FrontendSettings(colmap_max_features=512)).infer(frames, imgs)
 
 
+def _sfm_model(f_model: float, seed: int = 0):
+    """A noise-free SfM model: 10 cameras of a slowly moving, turning camera (f = 200 px,
+    160x120, SIMPLE_RADIAL k = 0) looking at 150 points 2-4 m away; every point observed by
+    every camera. The model's camera starts at ``f_model`` (poses and points are the truth).
+    Returns (reconstruction, camera centres [10, 3])."""
+    import cv2
+    import pycolmap
+
+    from colmap_vggtgs.geometry import se3_inverse
+
+    rng = np.random.default_rng(seed)
+    f, W, H = 200.0, 160, 120
+    X = np.column_stack([rng.uniform(-3.0, 1.2, 150), rng.uniform(-0.9, 0.9, 150), rng.uniform(2, 4, 150)])
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(pycolmap.Camera(model="SIMPLE_RADIAL", width=W, height=H,
+                                                    params=[f_model, W / 2, H / 2, 0.0], camera_id=1))
+    T = []
+    for i in range(10):
+        M = np.eye(4)
+        M[:3, :3] = cv2.Rodrigues(np.array([0.0, 0.08 * i, 0.03 * i]))[0]
+        M[:3, 3] = [-0.03 * i, 0.01 * i, 0.0]
+        T.append(M)
+        xc = X @ M[:3, :3].T + M[:3, 3]
+        uv = f * xc[:, :2] / xc[:, 2:] + [W / 2, H / 2]
+        img = pycolmap.Image(name=f"{i:04d}.png", keypoints=np.ascontiguousarray(uv), camera_id=1, image_id=i + 1)
+        rec.add_image_with_trivial_frame(img, pycolmap.Rigid3d(np.ascontiguousarray(M[:3, :4])))
+    for p in range(len(X)):
+        track = pycolmap.Track()
+        for i in range(10):
+            track.add_element(i + 1, p)
+        rec.add_point3D(X[p], track, np.zeros(3, np.uint8))
+    rec.update_point_3d_errors()
+    return rec, se3_inverse(np.stack(T))[:, :3, 3]
+
+
+def _centres(rec) -> np.ndarray:
+    from colmap_vggtgs.geometry import se3_inverse
+
+    T = []
+    for i in range(1, rec.num_images() + 1):
+        M = np.eye(4)
+        M[:3] = rec.images[i].cam_from_world().matrix()
+        T.append(M)
+    return se3_inverse(np.stack(T))[:, :3, 3]
+
+
+def test_colmap_refix_focal_readjusts_a_departed_model():
+    """A model 35 % off the self-calibrated focal is re-adjusted with that focal fixed."""
+    import pycolmap
+
+    from colmap_vggtgs.frontend.colmap import ColmapFrontend, _focal
+    from colmap_vggtgs.geometry import umeyama
+
+    rec, c_gt = _sfm_model(f_model=130.0)
+    assert rec.compute_mean_reprojection_error() > 5.0  # the wrong focal does not fit
+    fe = ColmapFrontend()
+    fe.focal_prior = 200.0
+    new = fe._refix_focal(pycolmap, rec)
+    assert new is not rec and _focal(new) == pytest.approx(200.0)
+    assert new.compute_mean_reprojection_error() < 0.05
+    sim = umeyama(_centres(new), c_gt)
+    assert sim.s == pytest.approx(1.0, rel=0.02)
+    assert np.abs(sim.apply(_centres(new)) - c_gt).max() < 0.005
+    assert _focal(rec) == pytest.approx(130.0)  # the input model is left as it was
+    # within the tolerated departure (25 %) the model is returned untouched
+    fe.focal_prior = 180.0
+    ok, _ = _sfm_model(f_model=200.0)
+    assert fe._refix_focal(pycolmap, ok) is ok
+
+
+def test_colmap_refix_focal_keeps_the_model_when_the_fixed_focal_does_not_fit():
+    import pycolmap
+
+    from colmap_vggtgs.frontend.colmap import ColmapFrontend, _focal
+
+    rec, _ = _sfm_model(f_model=200.0)  # the truth, 0 px
+    fe = ColmapFrontend()
+    fe.focal_prior = 600.0  # a wrong self-calibration: 3x
+    assert fe._refix_focal(pycolmap, rec) is rec
+    assert _focal(rec) == pytest.approx(200.0)
+    # and models far (> 2x) from the prior rank below every plausible one
+    assert not fe._focal_plausible(rec)
+    fe.focal_prior = 210.0
+    assert fe._focal_plausible(rec)
+    far, _ = _sfm_model(f_model=450.0)
+    assert fe._rank(rec) > fe._rank(far)
+
+
 def test_focal_from_homographies():
     from scipy.spatial.transform import Rotation
 

@@ -15,6 +15,10 @@ Per window:
    points) is kept; when fewer than 80 % of the frames register, the mapping is re-run
    on the same matches with COLMAP's stricter initialisation and the self-calibrated
    focal held fixed (this rescued 2 of 3 poorly registered windows of fr1/rpy);
+4b. when the kept model's focal departs from the self-calibrated one by more than 25 %,
+   it is bundle-adjusted again with that focal fixed (same registration; see
+   :meth:`ColmapFrontend._refix_focal`): the low-parallax focal / baseline trade-off
+   otherwise gives the submap a camera path far too long for its depth;
 5. conversion to a :class:`WindowPrior`:
 
    * ``cam_from_world`` window-local: the first *registered* frame is the identity;
@@ -56,6 +60,13 @@ from .base import build_prior, check_window
 logger = logging.getLogger(__name__)
 
 FOCAL_PRIOR_FACTOR = 1.2  # COLMAP's default focal guess without EXIF: 1.2 * max(W, H)
+REFIX_BA_ITERATIONS = 300  # Ceres iterations per re-adjustment at a fixed focal (see _refix_focal)
+REFIX_MAX_ERROR_PX = 4.0  # points reprojecting worse after it are removed
+# A window whose best model has a focal this many times away from the self-calibrated one
+# (after the re-adjustment) fails: on fr1/rpy such models (702 and 2264 px against 253 px at
+# 320x240, 4 and 6 of 25 frames registered) gave submaps whose camera paths were 13x and 23x
+# too long for their depth, and the chain of submaps inherited that.
+MAX_FOCAL_DEPARTURE = 2.0
 
 
 class ColmapFrontend:
@@ -66,7 +77,8 @@ class ColmapFrontend:
     def __init__(self, settings: Optional[FrontendSettings] = None, splat: int = 3,
                  num_threads: int = -1, workdir: Optional[Path] = None,
                  fix_self_calibrated_focal: bool = False, relaxed_init: bool = True,
-                 min_registered_fraction: float = 0.8, max_retries: int = 2, min_points3D: int = 100):
+                 min_registered_fraction: float = 0.8, max_retries: int = 2, min_points3D: int = 100,
+                 refix_focal_departure: float = 0.25):
         """``splat``: odd side of the square each observation's depth is written to;
         ``workdir``: keep COLMAP's files there (None: a temporary folder);
         ``fix_self_calibrated_focal``: hold the homography focal fixed in COLMAP's BA
@@ -78,7 +90,10 @@ class ColmapFrontend:
         then with the focal length fixed at the self-calibrated value, up to
         ``max_retries`` times; the run registering most frames (then most points) wins;
         ``min_points3D``: models with fewer triangulated points do not count (their
-        sparse depth could not initialise a map)."""
+        sparse depth could not initialise a map);
+        ``refix_focal_departure``: when the SfM focal departs from the self-calibrated focal
+        by more than this fraction, the model is re-adjusted with that focal fixed
+        (:meth:`_refix_focal`; 0 turns it off)."""
         self.settings = settings or FrontendSettings()
         if splat < 1 or splat % 2 == 0:
             raise ValueError(f"splat must be a positive odd number, got {splat}")
@@ -91,7 +106,10 @@ class ColmapFrontend:
         self.max_retries = max_retries
         self.min_points3D = min_points3D
         self.relaxed_init = relaxed_init
+        self.refix_focal_departure = refix_focal_departure
         self.focal_prior: Optional[float] = None  # the last window's self-calibrated focal (px)
+        self.sequence_focals: list[float] = []  # every window's homography focal so far (px)
+        self._sequence_size: Optional[tuple[int, int]] = None
 
     # ------------------------------------------------------------------
     def infer(self, frames: list[Frame], images: np.ndarray) -> WindowPrior:
@@ -176,10 +194,10 @@ class ColmapFrontend:
             except Exception as e:  # pycolmap raises plain RuntimeError/ValueError
                 errors.append(str(e))
                 continue
-            if cand is not None and (rec is None or _rank(cand) > _rank(rec)):
+            if cand is not None and (rec is None or self._rank(cand) > self._rank(rec)):
                 rec = cand
             n_reg = 0 if rec is None else rec.num_reg_images()
-            if n_reg >= target:
+            if n_reg >= target and self._focal_plausible(rec):
                 break
             if k + 1 < len(attempts):
                 logger.info("colmap frontend: %d/%d frames registered; retrying the mapping with "
@@ -192,7 +210,82 @@ class ColmapFrontend:
                 f"colmap frontend: no reconstruction for the window {frames[0].name}..{frames[-1].name} "
                 f"({S} frames): no model with >= 2 registered frames and >= {self.min_points3D} "
                 f"triangulated points (too few matches, blur, or too little parallax){why}")
+        if self.focal_prior is not None and self.refix_focal_departure > 0:
+            rec = self._refix_focal(pycolmap, rec)
+        if not self._focal_plausible(rec):
+            raise FrontendError(
+                f"colmap frontend: the window {frames[0].name}..{frames[-1].name} only reconstructs with a focal "
+                f"length of {_focal(rec):.0f} px, more than {MAX_FOCAL_DEPARTURE:g}x away from the "
+                f"self-calibrated {self.focal_prior:.0f} px: its camera path and depth would not fit the others")
         return self._to_prior(rec, frames, images, local_names)
+
+    def _focal_plausible(self, rec) -> bool:
+        """False when the model's focal is more than MAX_FOCAL_DEPARTURE x from the prior."""
+        if rec is None or self.focal_prior is None:
+            return rec is not None
+        return abs(np.log(_focal(rec) / self.focal_prior)) <= np.log(MAX_FOCAL_DEPARTURE)
+
+    def _rank(self, rec) -> tuple[bool, int, int]:
+        """Models with a plausible focal first, then more registered frames, then more points."""
+        return (self._focal_plausible(rec),) + _rank(rec)
+
+    # ------------------------------------------------------------------
+    def _refix_focal(self, pycolmap, rec):
+        """Re-adjust a model whose SfM focal departs from the self-calibrated focal.
+
+        With little parallax, focal length and baseline trade off in SfM: on fr1/rpy one window
+        ended at 168 px (the factory focal is 259 px at 320x240) with camera paths 14x too long
+        for their depth, and the submap chain inherits that scale. Both solutions reproject
+        equally well (0.51 px), so the model is bundle-adjusted again with the focal fixed at
+        the self-calibrated value (same registration and tracks; points that end above
+        ``REFIX_MAX_ERROR_PX`` are removed and the adjustment repeated). The re-adjusted model
+        is kept when its mean reprojection error stays within 2x of the original.
+        """
+        f_sfm = _focal(rec)
+        f0 = self.focal_prior
+        if abs(np.log(f_sfm / f0)) <= np.log(1.0 + self.refix_focal_departure):
+            return rec
+        err0 = rec.compute_mean_reprojection_error()
+        new = pycolmap.Reconstruction(rec)
+        for c in new.cameras.values():
+            params = np.array(c.params, dtype=np.float64)
+            for k in c.focal_length_idxs():
+                params[k] = f0
+            c.params = params
+        opts = pycolmap.BundleAdjustmentOptions()
+        opts.refine_focal_length = False
+        opts.refine_principal_point = False
+        opts.refine_extra_params = True
+        opts.ceres.solver_options.max_num_iterations = REFIX_BA_ITERATIONS
+        opts.print_summary = False
+        try:
+            for _ in range(2):
+                config = pycolmap.BundleAdjustmentConfig()
+                for image_id in new.reg_image_ids():
+                    config.add_image(image_id)
+                # fixed gauge: without it the normal equations are singular and Ceres logs
+                # a failed Cholesky factorisation at every rejected step
+                config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+                pycolmap.create_default_bundle_adjuster(opts, config, new).solve()
+                new.update_point_3d_errors()
+                bad = [k for k, p in new.points3D.items() if not np.isfinite(p.error) or p.error > REFIX_MAX_ERROR_PX]
+                for k in bad:
+                    new.delete_point3D(k)
+        except Exception as e:  # keep the mapped model rather than fail the window
+            logger.warning("colmap frontend: re-adjusting with the focal fixed at %.1f px failed (%s); keeping "
+                           "the SfM focal %.1f px", f0, e, f_sfm)
+            return rec
+        new.update_point_3d_errors()
+        err1 = new.compute_mean_reprojection_error()
+        if new.num_points3D() < self.min_points3D or not np.isfinite(err1) or err1 > 2.0 * max(err0, 0.25):
+            logger.warning("colmap frontend: SfM focal %.1f px departs from the self-calibrated %.1f px, and the "
+                           "model re-adjusted at %.1f px does not fit (%.2f px vs %.2f px, %d points); keeping it",
+                           f_sfm, f0, f0, err1, err0, new.num_points3D())
+            return rec
+        logger.warning("colmap frontend: SfM focal %.1f px departed from the self-calibrated %.1f px (low parallax); "
+                       "re-adjusted with the focal fixed: reprojection %.2f -> %.2f px, %d -> %d points",
+                       f_sfm, f0, err0, err1, rec.num_points3D(), new.num_points3D())
+        return new
 
     # ------------------------------------------------------------------
     def _map(self, pycolmap, db_path: Path, image_dir: Path, out_dir: Path, S: int,
@@ -218,7 +311,7 @@ class ColmapFrontend:
         out_dir.mkdir(exist_ok=True)
         recs = pycolmap.incremental_mapping(db_path, image_dir, out_dir, options=opts)
         recs = [r for r in recs.values() if r.num_points3D() >= self.min_points3D and r.num_reg_images() >= 2]
-        return max(recs, key=_rank) if recs else None
+        return max(recs, key=self._rank) if recs else None
 
     # ------------------------------------------------------------------
     def _set_focal_prior(self, pycolmap, db_path: Path, W: int, H: int) -> bool:
@@ -232,7 +325,16 @@ class ColmapFrontend:
             hs = [np.asarray(g.H) for g in geoms
                   if len(g.inlier_matches) >= 50 and int(g.config) in (_PANORAMIC, _PLANAR_OR_PANORAMIC)]
             f = focal_from_homographies(hs, W, H)
-            if f is None:
+            if (W, H) != self._sequence_size:
+                self._sequence_size, self.sequence_focals = (W, H), []
+            if f is not None:
+                self.sequence_focals.append(f)
+                how = f"from {len(hs)} rotation-dominated pairs"
+            elif self.sequence_focals:
+                # one camera per sequence: an earlier window's self-calibration is the better guess
+                f = float(np.median(self.sequence_focals))
+                how = f"from {len(self.sequence_focals)} earlier window(s) ({len(hs)} rotation-like pairs here)"
+            else:
                 logger.debug("colmap frontend: %d rotation-like pairs, keeping the default focal prior", len(hs))
                 return False
             for cam in db.read_all_cameras():
@@ -242,7 +344,7 @@ class ColmapFrontend:
                 cam.params = params
                 cam.has_prior_focal_length = True
                 db.update_camera(cam)
-            logger.info("colmap frontend: focal prior %.1f px from %d rotation-dominated pairs", f, len(hs))
+            logger.info("colmap frontend: focal prior %.1f px %s", f, how)
             self.focal_prior = f
             return True
         finally:
@@ -327,11 +429,6 @@ class ColmapFrontend:
         for cid, (model, params) in cam_params.items():
             logger.info("colmap frontend: %d/%d frames registered, %d points, camera %s %s",
                         n, S, rec.num_points3D(), model, np.round(params, 4).tolist())
-        f_est = float(np.mean(Ks[:, 0, 0]))
-        if self.focal_prior is not None and abs(np.log(f_est / self.focal_prior)) > np.log(1.25):
-            logger.warning("colmap frontend: SfM focal %.1f px departs from the rotation-based estimate "
-                           "%.1f px (low parallax window); the BA will have to correct it",
-                           f_est, self.focal_prior)
         kept_frames = [frames[i] for i in keep]
         prior = build_prior(kept_frames, np.asarray(images)[keep], T, Ks, depth, conf, valid, source=self.name)
         return prior
@@ -339,6 +436,11 @@ class ColmapFrontend:
 
 def _rank(rec) -> tuple[int, int]:
     return (rec.num_reg_images(), rec.num_points3D())
+
+
+def _focal(rec) -> float:
+    cam = next(iter(rec.cameras.values()))
+    return float(np.mean([cam.params[k] for k in cam.focal_length_idxs()]))
 
 
 # pycolmap TwoViewGeometry.config values of pairs explained by a homography.
