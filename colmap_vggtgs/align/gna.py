@@ -106,7 +106,8 @@ def _visible_in_view(points_world: np.ndarray, cam_from_world: np.ndarray, subma
     if (W, H) != (cam.width, cam.height):  # depth stored at another size: rescale pixels
         uv = (uv + 0.5) * np.array([W / cam.width, H / cam.height]) - 0.5
     finite = np.isfinite(uv).all(1)  # points behind the camera or beyond the lens' field of view
-    uv = np.where(finite[:, None], uv, -1.0)
+    # clipped first: a point near the image plane projects beyond the int64 range
+    uv = np.clip(np.where(finite[:, None], uv, -1.0), -1.0, float(max(W, H)) + 1.0)
     x = np.round(uv[:, 0]).astype(np.int64)
     y = np.round(uv[:, 1]).astype(np.int64)
     ok &= (x >= 0) & (x < W) & (y >= 0) & (y < H) & finite
