@@ -95,14 +95,36 @@ def build_frontend(kind: str, settings, device):
     """None (the pipeline builds it from settings) or a VGGT frontend with random weights."""
     if kind != "vggt-random":
         return None
+    import numpy as np
     import torch
 
     from colmap_vggtgs.frontend.vggt.weights import random_vggt
     from colmap_vggtgs.frontend.vggt_frontend import VGGTFrontend
 
+    class RandomWeightsVGGT(VGGTFrontend):
+        """The network runs in full (its time and memory do not depend on the weights), but
+        random weights decode to non-finite or absurd cameras. So that the stages after it
+        run and can be timed, every window gets a usable stand-in: a pinhole camera with
+        COLMAP's default focal (1.2 max(W, H)), a camera sliding sideways by 1 % of the
+        median depth per frame, and the decoded depth normalised to median 1 and clipped to
+        [0.2, 5]. The downstream work (Gaussians, renders, iterations) is then that of a
+        real window; accuracy is meaningless."""
+
+        def _build(self, frames, images, T, K, depth, conf, valid):
+            S, H, W = np.asarray(images).shape[:3]
+            f = 1.2 * max(W, H)
+            K = np.tile(np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]]), (S, 1, 1))
+            T = np.tile(np.eye(4), (S, 1, 1))
+            T[:, 0, 3] = -0.01 * np.arange(S)
+            d = np.where(np.isfinite(depth), np.abs(depth), 0.0)
+            med = float(np.median(d[d > 0])) if (d > 0).any() else 1.0
+            depth = np.clip(d / med, 0.2, 5.0).astype(np.float32)  # median 1, no zeros or outliers
+            conf = np.where(np.isfinite(conf), np.abs(conf), 1.0).astype(np.float32) + 1e-3
+            return super()._build(frames, images, T, K, depth, conf, np.ones_like(depth, bool))
+
     dev = torch.device(device if device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu"))
     model = random_vggt(dev, aggregator_dtype=torch.bfloat16 if dev.type == "cuda" else None)
-    return VGGTFrontend(settings.frontend, dev, model=model)
+    return RandomWeightsVGGT(settings.frontend, dev, model=model)
 
 
 def main(argv: list[str] | None = None) -> int:

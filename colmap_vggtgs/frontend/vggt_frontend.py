@@ -89,5 +89,8 @@ class VGGTFrontend:
         self.last_timings = {"preprocess": t1 - t0, "network": t2 - t1, "postprocess": time.perf_counter() - t2}
         logger.info("vggt: %d frames at %dx%d in %.2f s (network %.2f s)", S, w, h,
                     time.perf_counter() - t0, t2 - t1)
-        return build_prior(frames, images, T, K.cpu().numpy(), depth_np, conf.cpu().numpy(), valid_np,
-                           source=self.name)
+        return self._build(frames, images, T, K.cpu().numpy(), depth_np, conf.cpu().numpy(), valid_np)
+
+    def _build(self, frames, images, T, K, depth, conf, valid) -> WindowPrior:
+        """The decoded network outputs -> WindowPrior (a hook for the random-weights benchmark)."""
+        return build_prior(frames, images, T, K, depth, conf, valid, source=self.name)
