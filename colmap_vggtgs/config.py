@@ -69,12 +69,19 @@ class FrontendSettings:
     colmap_camera_model: str = "SIMPLE_RADIAL"  # shared camera model in the COLMAP frontend
     colmap_max_features: int = 4096  # SIFT features per image
     colmap_exhaustive: bool = True  # exhaustive matching inside each window (else sequential)
+    # re-adjust a window's SfM model with the sequence's self-calibrated focal fixed when its
+    # own focal departs from it by more than this fraction (0: never)
+    colmap_refix_focal: float = 0.25
+    # single-threaded COLMAP (extraction, matching, mapping): the same input gives the same result
+    # (multi-threaded COLMAP registers weak windows differently from run to run)
+    colmap_deterministic: bool = True
 
     def validate(self) -> None:
         _check(self.kind in ("auto", "vggt", "colmap", "synthetic"),
                f"frontend.kind must be auto, vggt or colmap, got {self.kind!r}")
         _check(self.colmap_camera_model in ("SIMPLE_RADIAL", "OPENCV", "SIMPLE_PINHOLE", "PINHOLE", "RADIAL"),
                "frontend.colmap_camera_model must be a COLMAP model name")
+        _check(0.0 <= self.colmap_refix_focal, "frontend.colmap_refix_focal must be >= 0")
 
 
 @dataclass

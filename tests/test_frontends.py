@@ -305,6 +305,28 @@ def test_colmap_frontend_on_tum_fr1_rpy(shared_data):
     assert elapsed < 300
 
 
+def test_colmap_frontend_is_repeatable_on_a_weak_window(shared_data):
+    """The same window twice gives the same prior. fr1/rpy frames 0-40 at 320x240 are the
+    weak case: with COLMAP's threads and RANSAC seeds left free, three runs of this window
+    registered it at 168, 255 and 880 px."""
+    import cv2
+
+    from colmap_vggtgs.frontend.colmap import ColmapFrontend
+
+    paths = sorted((shared_data / "tum_fr1_rpy" / "rgb").glob("*.jpg"))[:41:2]
+    if len(paths) < 21:
+        pytest.skip("tum_fr1_rpy/rgb incomplete")
+    frames = [Frame(i, p.name, p, float(i)) for i, p in enumerate(paths)]
+    imgs = np.stack([cv2.resize(cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB), (320, 240),
+                                interpolation=cv2.INTER_AREA) for p in paths]).astype(np.float32) / 255
+    a = ColmapFrontend(FrontendSettings()).infer(frames, imgs)
+    b = ColmapFrontend(FrontendSettings()).infer(frames, imgs)
+    assert a.frame_indices == b.frame_indices
+    assert np.array_equal(a.cam_from_world, b.cam_from_world)
+    assert np.array_equal(a.depth, b.depth)
+    assert a.camera == b.camera
+
+
 # --------------------------------------------------------------------------- VGGT wrapper
 class _FakeVGGT:
     """Returns fixed pose encodings and depth at the model-input size (no network)."""

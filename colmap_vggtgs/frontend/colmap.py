@@ -60,6 +60,7 @@ from .base import build_prior, check_window
 logger = logging.getLogger(__name__)
 
 FOCAL_PRIOR_FACTOR = 1.2  # COLMAP's default focal guess without EXIF: 1.2 * max(W, H)
+RANSAC_SEED = 0  # two-view geometry RANSAC (COLMAP's default, -1, is a new seed every run)
 REFIX_BA_ITERATIONS = 300  # Ceres iterations per re-adjustment at a fixed focal (see _refix_focal)
 REFIX_MAX_ERROR_PX = 4.0  # points reprojecting worse after it are removed
 # A window whose best model has a focal this many times away from the self-calibrated one
@@ -78,7 +79,7 @@ class ColmapFrontend:
                  num_threads: int = -1, workdir: Optional[Path] = None,
                  fix_self_calibrated_focal: bool = False, relaxed_init: bool = True,
                  min_registered_fraction: float = 0.8, max_retries: int = 2, min_points3D: int = 100,
-                 refix_focal_departure: float = 0.25):
+                 refix_focal_departure: Optional[float] = None):
         """``splat``: odd side of the square each observation's depth is written to;
         ``workdir``: keep COLMAP's files there (None: a temporary folder);
         ``fix_self_calibrated_focal``: hold the homography focal fixed in COLMAP's BA
@@ -93,7 +94,7 @@ class ColmapFrontend:
         sparse depth could not initialise a map);
         ``refix_focal_departure``: when the SfM focal departs from the self-calibrated focal
         by more than this fraction, the model is re-adjusted with that focal fixed
-        (:meth:`_refix_focal`; 0 turns it off)."""
+        (:meth:`_refix_focal`; 0 turns it off; None: ``settings.colmap_refix_focal``)."""
         self.settings = settings or FrontendSettings()
         if splat < 1 or splat % 2 == 0:
             raise ValueError(f"splat must be a positive odd number, got {splat}")
@@ -106,7 +107,12 @@ class ColmapFrontend:
         self.max_retries = max_retries
         self.min_points3D = min_points3D
         self.relaxed_init = relaxed_init
-        self.refix_focal_departure = refix_focal_departure
+        self.refix_focal_departure = (self.settings.colmap_refix_focal if refix_focal_departure is None
+                                      else refix_focal_departure)
+        # extraction, matching, mapping and the re-adjustment single-threaded: COLMAP's results
+        # then do not depend on thread scheduling (with threads, even the image ids follow the
+        # order in which extraction finishes)
+        self.deterministic = bool(self.settings.colmap_deterministic)
         self.focal_prior: Optional[float] = None  # the last window's self-calibrated focal (px)
         self.sequence_focals: list[float] = []  # every window's homography focal so far (px)
         self._sequence_size: Optional[tuple[int, int]] = None
@@ -155,7 +161,7 @@ class ColmapFrontend:
         reader.camera_model = s.colmap_camera_model
         reader.default_focal_length_factor = FOCAL_PRIOR_FACTOR
         extraction = pycolmap.FeatureExtractionOptions()
-        extraction.num_threads = self.num_threads
+        extraction.num_threads = 1 if self.deterministic else self.num_threads
         extraction.use_gpu = False
         extraction.sift.max_num_features = s.colmap_max_features
         pycolmap.extract_features(db_path, image_dir, image_names=local_names,
@@ -165,14 +171,20 @@ class ColmapFrontend:
 
         t = time.perf_counter()
         matching = pycolmap.FeatureMatchingOptions()
-        matching.num_threads = self.num_threads
+        matching.num_threads = 1 if self.deterministic else self.num_threads
         matching.use_gpu = False
+        # Two-view RANSAC draws a fresh random seed per run unless given one; the registration
+        # of weak windows then changes from run to run (fr1/rpy window 0: 168, 255 or 880 px).
+        verification = pycolmap.TwoViewGeometryOptions()
+        verification.ransac.random_seed = RANSAC_SEED
         if s.colmap_exhaustive:
-            pycolmap.match_exhaustive(db_path, matching_options=matching, device=pycolmap.Device.cpu)
+            pycolmap.match_exhaustive(db_path, matching_options=matching, verification_options=verification,
+                                      device=pycolmap.Device.cpu)
         else:
             pairing = pycolmap.SequentialPairingOptions()
             pairing.overlap = 10
             pycolmap.match_sequential(db_path, matching_options=matching, pairing_options=pairing,
+                                      verification_options=verification,
                                       device=pycolmap.Device.cpu)
         timings["match"] = time.perf_counter() - t
         self.focal_prior = None
@@ -258,6 +270,8 @@ class ColmapFrontend:
         opts.refine_extra_params = True
         opts.ceres.solver_options.max_num_iterations = REFIX_BA_ITERATIONS
         opts.print_summary = False
+        if self.deterministic:
+            opts.ceres.solver_options.num_threads = 1
         try:
             for _ in range(2):
                 config = pycolmap.BundleAdjustmentConfig()
@@ -292,7 +306,7 @@ class ColmapFrontend:
              relaxed: bool, fix_focal: bool):
         """One incremental-mapping run; the best model with 3D points, or None."""
         opts = pycolmap.IncrementalPipelineOptions()
-        opts.num_threads = self.num_threads
+        opts.num_threads = 1 if self.deterministic else self.num_threads
         opts.min_model_size = min(3, S)
         opts.multiple_models = True
         opts.extract_colors = False
@@ -330,6 +344,11 @@ class ColmapFrontend:
             if f is not None:
                 self.sequence_focals.append(f)
                 how = f"from {len(hs)} rotation-dominated pairs"
+                if len(self.sequence_focals) > 1:
+                    # one camera per sequence: the median over the windows so far is steadier
+                    # than one window's estimate (fr1/rpy: 253-275 px at 320x240 per window)
+                    f_own, f = f, float(np.median(self.sequence_focals))
+                    how += f" ({f_own:.1f} px); median of {len(self.sequence_focals)} windows"
             elif self.sequence_focals:
                 # one camera per sequence: an earlier window's self-calibration is the better guess
                 f = float(np.median(self.sequence_focals))
