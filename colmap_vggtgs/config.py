@@ -75,6 +75,9 @@ class FrontendSettings:
     # single-threaded COLMAP (extraction, matching, mapping): the same input gives the same result
     # (multi-threaded COLMAP registers weak windows differently from run to run)
     colmap_deterministic: bool = True
+    # a window whose best model registers fewer than this fraction of its frames fails (its
+    # frames become non-keyframes, tracked against the neighbouring submaps)
+    colmap_min_registered: float = 0.4
 
     def validate(self) -> None:
         _check(self.kind in ("auto", "vggt", "colmap", "synthetic"),
@@ -82,6 +85,7 @@ class FrontendSettings:
         _check(self.colmap_camera_model in ("SIMPLE_RADIAL", "OPENCV", "SIMPLE_PINHOLE", "PINHOLE", "RADIAL"),
                "frontend.colmap_camera_model must be a COLMAP model name")
         _check(0.0 <= self.colmap_refix_focal, "frontend.colmap_refix_focal must be >= 0")
+        _check(0.0 <= self.colmap_min_registered <= 1.0, "frontend.colmap_min_registered must be in [0, 1]")
 
 
 @dataclass

@@ -150,6 +150,21 @@ def test_colmap_frontend_on_synthetic_orbit(orbit_seq):
     assert np.all(prior.camera.dist() == 0)
 
 
+def test_colmap_frontend_fails_a_mostly_unregistered_window(orbit_seq):
+    """12 textured orbit frames and 6 blank ones: 12 of 18 can register. Needing 80 % fails the
+    window; needing 40 % keeps the 12 (the blank frames are dropped)."""
+    from colmap_vggtgs.frontend.colmap import ColmapFrontend
+
+    imgs = np.concatenate([orbit_seq.images, np.full((6,) + orbit_seq.images.shape[1:], 0.5, np.float32)])
+    frames = orbit_seq.frames() + [Frame(12 + i, f"blank{i}.png", None, 12.0 + i) for i in range(6)]
+    strict = FrontendSettings(colmap_max_features=2048, colmap_min_registered=0.8)
+    with pytest.raises(FrontendError, match=r"of 18 frames .* registered \(need 15"):
+        ColmapFrontend(strict, max_retries=0).infer(frames, imgs)
+    loose = FrontendSettings(colmap_max_features=2048, colmap_min_registered=0.4)
+    prior = ColmapFrontend(loose, max_retries=0).infer(frames, imgs)
+    assert 8 <= len(prior.frame_indices) <= 12 and max(prior.frame_indices) < 12
+
+
 def test_colmap_frontend_total_failure_raises():
     from colmap_vggtgs.frontend.colmap import ColmapFrontend
 

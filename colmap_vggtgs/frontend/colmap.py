@@ -224,6 +224,14 @@ class ColmapFrontend:
                 f"triangulated points (too few matches, blur, or too little parallax){why}")
         if self.focal_prior is not None and self.refix_focal_departure > 0:
             rec = self._refix_focal(pycolmap, rec)
+        n_min = max(2, int(np.ceil(s.colmap_min_registered * S)))
+        if rec.num_reg_images() < n_min:
+            # On fr1/rpy a 3-of-25 window became a submap whose camera path was 23x too long for
+            # its depth (1.1-2.4x for the others), and the scale of every later submap followed it.
+            raise FrontendError(
+                f"colmap frontend: only {rec.num_reg_images()} of {S} frames of the window "
+                f"{frames[0].name}..{frames[-1].name} registered (need {n_min}, "
+                f"frontend.colmap_min_registered={s.colmap_min_registered:g}): too little parallax or texture")
         if not self._focal_plausible(rec):
             raise FrontendError(
                 f"colmap frontend: the window {frames[0].name}..{frames[-1].name} only reconstructs with a focal "
