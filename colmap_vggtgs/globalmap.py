@@ -83,7 +83,7 @@ def bridge_gap(ref: SubmapResult, src: SubmapResult, source) -> tuple[Sim3, str]
     Uses ``ref``'s last keyframe and ``src``'s first (neighbours in time): first the feature
     bridge of loop closure (matches lifted with ``ref``'s rendered depth, PnP in ``src``'s frame,
     scale from ``src``'s depth); if that fails, pose continuity: ``src``'s first camera is put on
-    ``ref``'s last camera, with the scale from the ratio of their median rendered depths.
+    ``ref``'s last camera, with the scale from the ratio of the two submaps' median rendered depths.
     """
     from .align.loops import colmap_bridge
     from .geometry import se3_inverse
@@ -102,15 +102,21 @@ def bridge_gap(ref: SubmapResult, src: SubmapResult, source) -> tuple[Sim3, str]
         why = str(e)
     T_r = np.asarray(ref.cam_from_world[i_ref], np.float64)
     T_s = np.asarray(src.cam_from_world[i_src], np.float64)
-    d_r = np.asarray(ref.depth[i_ref], np.float64)
-    d_s = np.asarray(src.depth[i_src], np.float64)
-    scale = 1.0
-    if (d_r > 0).any() and (d_s > 0).any():
-        scale = float(np.median(d_r[d_r > 0]) / np.median(d_s[d_s > 0]))
+    # Scale from the whole submaps' rendered depth (median of the per-frame medians), not from
+    # the two boundary frames: on fr1/rpy the last keyframe of a submap rendered 3x the depth of
+    # its others, and the link made every later submap 6x too small.
+    d_r, d_s = _median_depth(ref), _median_depth(src)
+    scale = d_r / d_s if d_r > 0 and d_s > 0 else 1.0
     R = T_r[:3, :3].T @ T_s[:3, :3]
     c_r = se3_inverse(T_r)[:3, 3]
     c_s = se3_inverse(T_s)[:3, 3]
     return Sim3(scale, R, c_r - scale * R @ c_s), f"by pose continuity (feature bridge failed: {why})"
+
+
+def _median_depth(res: SubmapResult) -> float:
+    """Median over a submap's frames of each frame's median rendered depth (0: none)."""
+    meds = [float(np.median(d[d > 0])) for d in np.asarray(res.depth) if (d > 0).any()]
+    return float(np.median(meds)) if meds else 0.0
 
 
 def _loops(submaps, source, settings: Settings, chain: list[Sim3], report: dict, frontend_factory):

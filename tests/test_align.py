@@ -266,8 +266,10 @@ def test_vggt_bridge_with_ground_truth_frontend(loop_seq):
 def test_gap_between_submaps_is_linked_by_pose_continuity():
     """Consecutive submaps without a shared keyframe (their overlap frame failed to register):
     when the feature bridge cannot run, the link puts the later submap's first camera on the
-    earlier one's last camera, with the scale from the rendered depths. With the two frames
-    showing the same view, that is the exact ref_from_src."""
+    earlier one's last camera, with the scale from the submaps' rendered depths. With the two
+    frames showing the same view, that is the exact ref_from_src. The earlier submap's last
+    frame renders 3x its others' depth (as one did on fr1/rpy): the scale comes from the whole
+    submaps, so it does not matter."""
     from types import SimpleNamespace
 
     from colmap_vggtgs.geometry import Sim3, so3_exp
@@ -285,9 +287,9 @@ def test_gap_between_submaps_is_linked_by_pose_continuity():
     T_s[:3, 3] = s * T_r[:3, 3] - T_r[:3, :3] @ R.T @ t
     depth = rng.uniform(1.0, 3.0, size=(12, 16))
     ref = SimpleNamespace(frame_indices=[0, 2, 5], cam_from_world=np.stack([np.eye(4), np.eye(4), T_r]),
-                          depth=np.stack([depth, depth, depth]))
+                          depth=np.stack([depth, depth, 3.0 * depth]))
     src = SimpleNamespace(frame_indices=[6, 8], cam_from_world=np.stack([T_s, np.eye(4)]),
-                          depth=np.stack([s * depth, depth]))
+                          depth=np.stack([s * depth, s * depth]))
 
     class NoImages:
         def load_many(self, frames):
