@@ -161,7 +161,7 @@ class ColmapFrontend:
         reader.camera_model = s.colmap_camera_model
         reader.default_focal_length_factor = FOCAL_PRIOR_FACTOR
         extraction = pycolmap.FeatureExtractionOptions()
-        extraction.num_threads = 1 if self.deterministic else self.num_threads
+        extraction.num_threads = self._threads
         extraction.use_gpu = False
         extraction.sift.max_num_features = s.colmap_max_features
         pycolmap.extract_features(db_path, image_dir, image_names=local_names,
@@ -171,7 +171,7 @@ class ColmapFrontend:
 
         t = time.perf_counter()
         matching = pycolmap.FeatureMatchingOptions()
-        matching.num_threads = 1 if self.deterministic else self.num_threads
+        matching.num_threads = self._threads
         matching.use_gpu = False
         # Two-view RANSAC draws a fresh random seed per run unless given one; the registration
         # of weak windows then changes from run to run (fr1/rpy window 0: 168, 255 or 880 px).
@@ -239,11 +239,20 @@ class ColmapFrontend:
                 f"self-calibrated {self.focal_prior:.0f} px: its camera path and depth would not fit the others")
         return self._to_prior(rec, frames, images, local_names)
 
+    @property
+    def _threads(self) -> int:
+        """COLMAP's thread count: 1 in deterministic mode."""
+        return 1 if self.deterministic else self.num_threads
+
+    def _focal_departure(self, rec) -> float:
+        """|log(model focal / self-calibrated focal)|."""
+        return abs(float(np.log(_focal(rec) / self.focal_prior)))
+
     def _focal_plausible(self, rec) -> bool:
         """False when the model's focal is more than MAX_FOCAL_DEPARTURE x from the prior."""
         if rec is None or self.focal_prior is None:
             return rec is not None
-        return abs(np.log(_focal(rec) / self.focal_prior)) <= np.log(MAX_FOCAL_DEPARTURE)
+        return self._focal_departure(rec) <= np.log(MAX_FOCAL_DEPARTURE)
 
     def _rank(self, rec) -> tuple[bool, int, int]:
         """Models with a plausible focal first, then more registered frames, then more points."""
@@ -263,7 +272,7 @@ class ColmapFrontend:
         """
         f_sfm = _focal(rec)
         f0 = self.focal_prior
-        if abs(np.log(f_sfm / f0)) <= np.log(1.0 + self.refix_focal_departure):
+        if self._focal_departure(rec) <= np.log(1.0 + self.refix_focal_departure):
             return rec
         err0 = rec.compute_mean_reprojection_error()
         new = pycolmap.Reconstruction(rec)
@@ -297,7 +306,6 @@ class ColmapFrontend:
             logger.warning("colmap frontend: re-adjusting with the focal fixed at %.1f px failed (%s); keeping "
                            "the SfM focal %.1f px", f0, e, f_sfm)
             return rec
-        new.update_point_3d_errors()
         err1 = new.compute_mean_reprojection_error()
         if new.num_points3D() < self.min_points3D or not np.isfinite(err1) or err1 > 2.0 * max(err0, 0.25):
             logger.warning("colmap frontend: SfM focal %.1f px departs from the self-calibrated %.1f px, and the "
@@ -314,7 +322,7 @@ class ColmapFrontend:
              relaxed: bool, fix_focal: bool):
         """One incremental-mapping run; the best model with 3D points, or None."""
         opts = pycolmap.IncrementalPipelineOptions()
-        opts.num_threads = 1 if self.deterministic else self.num_threads
+        opts.num_threads = self._threads
         opts.min_model_size = min(3, S)
         opts.multiple_models = True
         opts.extract_colors = False
@@ -349,21 +357,22 @@ class ColmapFrontend:
             f = focal_from_homographies(hs, W, H)
             if (W, H) != self._sequence_size:
                 self._sequence_size, self.sequence_focals = (W, H), []
+            # one camera per sequence: the median over the windows so far is steadier than one
+            # window's estimate (fr1/rpy: 253-275 px at 320x240), and it stands in for windows
+            # without rotation-dominated pairs
             if f is not None:
                 self.sequence_focals.append(f)
-                how = f"from {len(hs)} rotation-dominated pairs"
-                if len(self.sequence_focals) > 1:
-                    # one camera per sequence: the median over the windows so far is steadier
-                    # than one window's estimate (fr1/rpy: 253-275 px at 320x240 per window)
-                    f_own, f = f, float(np.median(self.sequence_focals))
-                    how += f" ({f_own:.1f} px); median of {len(self.sequence_focals)} windows"
-            elif self.sequence_focals:
-                # one camera per sequence: an earlier window's self-calibration is the better guess
-                f = float(np.median(self.sequence_focals))
-                how = f"from {len(self.sequence_focals)} earlier window(s) ({len(hs)} rotation-like pairs here)"
-            else:
+            if not self.sequence_focals:
                 logger.debug("colmap frontend: %d rotation-like pairs, keeping the default focal prior", len(hs))
                 return False
+            f_own, f = f, float(np.median(self.sequence_focals))
+            n = len(self.sequence_focals)
+            if f_own is None:
+                how = f"from {n} earlier window(s) ({len(hs)} rotation-like pairs here)"
+            else:
+                how = f"from {len(hs)} rotation-dominated pairs"
+                if n > 1:
+                    how += f" ({f_own:.1f} px); median of {n} windows"
             for cam in db.read_all_cameras():
                 params = np.array(cam.params, dtype=np.float64)
                 for k in cam.focal_length_idxs():

@@ -234,7 +234,7 @@ class SubmapBA:
         """Render ``views`` and evaluate the objective.
 
         Returns (loss, terms, render output); ``terms`` is a detached [4] tensor (total, rgb,
-        depth, iso) on the device (see :meth:`LossTerms.of`).
+        depth, iso) on the device, read by :meth:`step` into a :class:`LossTerms`.
         """
         from ..render import render
 
@@ -268,11 +268,8 @@ class SubmapBA:
         self.optimizer.zero_grad(set_to_none=True)
         loss, terms_t, out = self.compute_loss(views)
         loss.backward()
-        groups = self._groups()
-        with_grad = [(name, p) for name, p, _ in groups if p.grad is not None]
-        flags = [torch.isfinite(p).all() for _, p, _ in groups if p.numel() > 0]
-        flags = [torch.stack(flags).all() if flags else terms_t.new_ones((), dtype=torch.bool)]
-        flags += [torch.isfinite(p.grad).all() for _, p in with_grad]
+        with_grad = [(name, p) for name, p, _ in self._groups() if p.grad is not None]
+        flags = [self._params_finite_flag()] + [torch.isfinite(p.grad).all() for _, p in with_grad]
         vals = torch.cat([terms_t, torch.stack(flags).float()]).tolist()  # the one read per iteration
         terms = LossTerms(*vals[:4])
         if not math.isfinite(terms.total) or vals[4] < 0.5:
@@ -315,9 +312,13 @@ class SubmapBA:
         self.term_history.append(terms)
 
     # -- numerical guard ------------------------------------------------------
-    def _params_finite(self) -> bool:
+    def _params_finite_flag(self) -> torch.Tensor:
+        """0-d bool tensor on the device: every parameter is finite (no synchronisation)."""
         flags = [torch.isfinite(p).all() for _, p, _ in self._groups() if p.numel() > 0]
-        return bool(torch.stack(flags).all()) if flags else True
+        return torch.stack(flags).all() if flags else torch.ones((), dtype=torch.bool, device=self.device)
+
+    def _params_finite(self) -> bool:
+        return bool(self._params_finite_flag())
 
     def _take_snapshot(self) -> None:
         tensors, moments = {}, {}
