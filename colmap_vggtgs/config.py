@@ -78,6 +78,12 @@ class FrontendSettings:
     # a window whose best model registers fewer than this fraction of its frames fails (its
     # frames become non-keyframes, tracked against the neighbouring submaps)
     colmap_min_registered: float = 0.4
+    # compute the next windows' priors while the current window's BA runs (frontends that can:
+    # the COLMAP frontend); the results are those of the one-by-one order
+    overlap: bool = True
+    # windows whose COLMAP SfM runs at the same time with overlap (each single-threaded when
+    # deterministic); 0: one fewer than the CPU cores, at most 8
+    colmap_workers: int = 0
 
     def validate(self) -> None:
         _check(self.kind in ("auto", "vggt", "colmap", "synthetic"),
@@ -86,6 +92,7 @@ class FrontendSettings:
                "frontend.colmap_camera_model must be a COLMAP model name")
         _check(0.0 <= self.colmap_refix_focal, "frontend.colmap_refix_focal must be >= 0")
         _check(0.0 <= self.colmap_min_registered <= 1.0, "frontend.colmap_min_registered must be in [0, 1]")
+        _check(self.colmap_workers >= 0, "frontend.colmap_workers must be >= 0 (0: automatic)")
 
 
 @dataclass

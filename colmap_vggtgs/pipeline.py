@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -291,36 +292,71 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
         done[wi] = cache.stored(out.header, folder)
         runfolder.update_state(out_dir, submaps_done=len(done), last_window=wi)
 
-    try:
-        for wi, window in enumerate(windows):
-            folder = sub_root / f"{wi:03d}"
-            if resume and folder.is_dir():
-                try:
-                    done[wi] = cache.stored(load_submap(folder), folder)
-                    log.info("resume: submap %d loaded from %s", wi, folder)
-                    overall.update(1)
-                    continue
-                except Exception as e:  # a damaged folder is recomputed, not fatal
-                    log.warning("submap %d in %s could not be loaded (%s); recomputing it", wi, folder, e)
-            if frontend is None:
-                with timer.stage("frontend_init"):
-                    frontend = make_frontend(settings.frontend, device)
-                log.info("frontend: %s", frontend.name)
-                runfolder.update_state(out_dir, frontend=frontend.name)
-            wframes = [frames[i] for i in window]
+    todo = []  # windows to compute, in order
+    for wi in range(len(windows)):
+        folder = sub_root / f"{wi:03d}"
+        if resume and folder.is_dir():
+            try:
+                done[wi] = cache.stored(load_submap(folder), folder)
+                log.info("resume: submap %d loaded from %s", wi, folder)
+                overall.update(1)
+                continue
+            except Exception as e:  # a damaged folder is recomputed, not fatal
+                log.warning("submap %d in %s could not be loaded (%s); recomputing it", wi, folder, e)
+        todo.append(wi)
+
+    # Frontends with ``submit`` (the COLMAP frontend: CPU work) compute the priors of the next
+    # windows on their own threads while this thread runs the BA; ``ahead`` bounds the
+    # windows (images and priors) held in memory.
+    queue: deque = deque()
+    upcoming = iter(todo)
+    ahead = 1
+
+    def fill() -> None:
+        while len(queue) < ahead:
+            wi = next(upcoming, None)
+            if wi is None:
+                return
+            wframes = [frames[i] for i in windows[wi]]
             with timer.stage("load_images"):
                 images = np.stack([source.load(f) for f in wframes])
+            fut = frontend.submit(wframes, images) if ahead > 1 else None
+            queue.append((wi, wframes, images, fut))
+
+    try:
+        if todo and frontend is None:
+            with timer.stage("frontend_init"):
+                frontend = make_frontend(settings.frontend, device)
+            log.info("frontend: %s", frontend.name)
+            runfolder.update_state(out_dir, frontend=frontend.name)
+        if todo and settings.frontend.overlap and callable(getattr(frontend, "submit", None)):
+            workers = max(1, int(getattr(frontend, "workers", 1)))
+            ahead = workers + 1
+            log.info("frontend: up to %d window(s) at a time, ahead of the bundle adjustment", workers)
+        while True:
+            fill()
+            if not queue:
+                break
+            wi, wframes, images, fut = queue.popleft()
+            window = windows[wi]
+            folder = sub_root / f"{wi:03d}"
             log.info("window %d/%d: %d keyframes (frames %d..%d)", wi + 1, len(windows), len(window),
                      window[0], window[-1])
             try:
-                with timer.stage("frontend"):
-                    prior = _retry_on_oom(lambda: frontend.infer(wframes, images), _shrink_frontend(frontend),
-                                          f"window {wi}: frontend")
+                with timer.stage("frontend"):  # with submit: the wait for a prior computed ahead
+                    if fut is not None:
+                        prior = fut.result()
+                    else:
+                        prior = _retry_on_oom(lambda: frontend.infer(wframes, images), _shrink_frontend(frontend),
+                                              f"window {wi}: frontend")
             except FrontendError as e:
                 log.warning("window %d: frontend failed (%s); its frames become non-keyframes", wi, e)
                 events.append({"window": wi, "kind": "frontend_failure", "message": str(e)})
                 overall.update(1)
                 continue
+            finally:
+                del images, fut
+            fill()  # the next windows start before this one's BA
             with timer.stage("ba"):  # in process: the BA itself; Ray: waiting for a free slot
                 while executor.pending() >= executor.capacity:
                     collect(executor.next_done())
@@ -340,6 +376,11 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
         executor.drain()  # tasks still running save their submaps, for --resume
         raise
     finally:
+        queue.clear()
+        if callable(getattr(frontend, "close", None)):
+            frontend.close()
+        if hasattr(frontend, "busy_seconds") and ahead > 1:
+            timer.timings["frontend_task_total"] = float(frontend.busy_seconds)
         executor.close()
         overall.bar.close()
     events.sort(key=lambda e: e["window"])  # the in-process order, whatever the completion order

@@ -5,7 +5,8 @@ Runs ``colmap_vggtgs.pipeline.reconstruct`` on a TUM sequence (default
 ``../shared/data/tum_fr1_rpy``, 723 frames) or any image folder, then prints one table:
 per stage the wall time, its share of the total and the peak GPU memory allocated while it
 ran; the full FPS (input frames / wall time of the whole run, frame reading included) and
-the backend FPS (input frames / wall time without the frontend's prior inference); the ATE
+the backend FPS (input frames / wall time without the frontend's prior inference, with the
+overlapping COLMAP frontend: without the time spent waiting for priors); the ATE
 over keyframes and over all frames against ``groundtruth.txt`` (Sim(3)-aligned, as
 ``evo_ape -as``) and, for TUM freiburg1 data, the calibration error against the factory
 calibration. With ``--colmap-baseline`` (the default) pycolmap's own SfM runs on the same
@@ -179,6 +180,8 @@ def main(argv: list[str] | None = None) -> int:
     state = json.loads((out / "run.json").read_text())
     timings = dict(state.get("timings") or result.summary.get("timings") or {})
     timings.pop("total", None)
+    # work done on other threads or workers, overlapped with the stages (not part of the wall time)
+    busy = {k: timings.pop(k) for k in list(timings) if k.endswith("_task_total")}
     peaks = state.get("gpu_peak_mib") or {}
 
     gt_calib = None
@@ -205,8 +208,12 @@ def main(argv: list[str] | None = None) -> int:
     lines.append(f"{'export+other':<16}{other:>10.2f}{100 * other / wall:>8.1f}%{pk_export:>15}")
     peak_all = max(peaks.values()) if peaks else None
     lines.append(f"{'total':<16}{wall:>10.2f}{100.0:>8.1f}%{(f'{peak_all:.0f}' if peak_all else '-'):>15}")
+    for k, v in busy.items():
+        what = {"frontend_task_total": "frontend threads", "ba_task_total": "BA workers"}.get(k, k)
+        lines.append(f"({what}: {v:.1f} s of work, overlapped with the stages above)")
     lines.append(f"full FPS {n_frames / wall:.3f} ({n_frames} frames / {wall:.1f} s, frame reading included)   "
-                 f"backend FPS {n_frames / max(wall - frontend_s, 1e-9):.3f} (without {frontend_s:.1f} s of prior inference)")
+                 f"backend FPS {n_frames / max(wall - frontend_s, 1e-9):.3f} (without {frontend_s:.1f} s of prior inference"
+                 f"{' left after the overlap' if 'frontend_task_total' in busy else ''})")
     if t_model > 0.5:
         lines.append(f"(building the random-weight model took {t_model:.1f} s, not counted)")
     summ = result.summary
@@ -223,7 +230,8 @@ def main(argv: list[str] | None = None) -> int:
     def write(colmap):
         table = "\n".join(lines)
         (out / "benchmark.json").write_text(json.dumps({
-            "device": dev_name, "frames": n_frames, "wall_s": wall, "timings": timings, "gpu_peak_mib": peaks,
+            "device": dev_name, "frames": n_frames, "wall_s": wall, "timings": timings, "overlapped": busy,
+            "gpu_peak_mib": peaks,
             "full_fps": n_frames / wall, "backend_fps": n_frames / max(wall - frontend_s, 1e-9),
             "frontend": args.frontend, "metrics": metrics,
             "colmap": None if colmap is None else {k: v for k, v in colmap.items() if k != "table"},

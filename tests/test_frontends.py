@@ -342,6 +342,88 @@ def test_colmap_frontend_is_repeatable_on_a_weak_window(shared_data):
     assert a.camera == b.camera
 
 
+def _tum_windows(shared_data, starts, step=2, size=21):
+    import cv2
+
+    paths = sorted((shared_data / "tum_fr1_rpy" / "rgb").glob("*.jpg"))
+    out = []
+    for s0 in starts:
+        ps = paths[s0:s0 + step * size:step]
+        if len(ps) < size:
+            pytest.skip("tum_fr1_rpy/rgb incomplete")
+        frames = [Frame(s0 + i, p.name, p, float(s0 + i)) for i, p in enumerate(ps)]
+        imgs = np.stack([cv2.resize(cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB), (320, 240),
+                                    interpolation=cv2.INTER_AREA) for p in ps]).astype(np.float32) / 255
+        out.append((frames, imgs))
+    return out
+
+
+def test_colmap_frontend_submit_gives_the_one_by_one_priors(shared_data):
+    """Three fr1/rpy windows on two threads give exactly the priors of three infer calls in
+    order, although the later windows take their focal prior from the earlier ones."""
+    from colmap_vggtgs.frontend.colmap import ColmapFrontend
+
+    windows = _tum_windows(shared_data, [0, 120, 240])
+    one = ColmapFrontend(FrontendSettings())
+    seq = [one.infer(f, im) for f, im in windows]
+    par = ColmapFrontend(FrontendSettings(colmap_workers=2))
+    assert par.workers == 2
+    try:
+        futures = [par.submit(f, im) for f, im in windows]
+        got = [fu.result(timeout=600) for fu in futures]
+    finally:
+        par.close()
+    for a, b in zip(seq, got):
+        assert a.frame_indices == b.frame_indices
+        assert np.array_equal(a.cam_from_world, b.cam_from_world)
+        assert np.array_equal(a.depth, b.depth)
+        assert a.camera == b.camera
+    assert par.busy_seconds > 0
+
+
+def test_focal_board_orders_concurrent_windows():
+    """Window 1 publishes first but reads its sequence only after window 0 has published;
+    a change of image size starts a new sequence; closing wakes a waiting window."""
+    import threading
+
+    from colmap_vggtgs.frontend.colmap import _FocalBoard
+
+    board = _FocalBoard()
+    t0, t1, t2 = board.reserve(), board.reserve(), board.reserve()
+    got = {}
+    th = threading.Thread(target=lambda: got.update(w1=board.sequence(t1, (320, 240))))
+    board.publish(t1, (320, 240), 260.0)
+    th.start()
+    th.join(0.3)
+    assert th.is_alive() and "w1" not in got  # waits for window 0
+    board.publish(t0, (320, 240), 250.0)
+    th.join(5)
+    assert got["w1"] == [250.0, 260.0]
+    board.publish(t0, (320, 240), 999.0)  # first publication wins
+    board.publish(t2, (640, 480), None)
+    assert board.sequence(t2, (640, 480)) == []  # new size: the 320x240 estimates do not count
+    t3 = board.reserve()
+    board.reserve()  # never published
+    t5 = board.reserve()
+    board.publish(t3, (640, 480), 500.0)
+    board.publish(t5, (640, 480), 510.0)
+    err = {}
+
+    def wait():
+        try:
+            board.sequence(t5, (640, 480))
+        except FrontendError as e:
+            err["e"] = e
+
+    th = threading.Thread(target=wait)
+    th.start()
+    th.join(0.3)
+    assert th.is_alive()
+    board.close()
+    th.join(5)
+    assert "stopped" in str(err["e"])
+
+
 # --------------------------------------------------------------------------- VGGT wrapper
 class _FakeVGGT:
     """Returns fixed pose encodings and depth at the model-input size (no network)."""

@@ -7,6 +7,7 @@ tensor; preprocessing must match exactly.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -14,7 +15,9 @@ import pytest
 import torch
 from torch.nn.attention import SDPBackend, sdpa_kernel
 
-REF = Path(__file__).resolve().parents[1].parent / "shared" / "vggt_reference"
+# COLMAP_VGGTGS_VGGT_REFERENCE: another copy of the folder (the GPU machine gets only what a call carries)
+REF = Path(os.environ.get("COLMAP_VGGTGS_VGGT_REFERENCE")
+           or Path(__file__).resolve().parents[1].parent / "shared" / "vggt_reference")
 pytestmark = pytest.mark.skipif(not REF.is_dir(), reason=f"VGGT reference vectors not found at {REF}")
 
 from colmap_vggtgs.errors import WeightsError  # noqa: E402

@@ -37,6 +37,14 @@ pipeline treats them as non-keyframes. When the window's first frame is among th
 the prior is anchored at the first registered frame (and the overlap with the previous
 window is lost: the pipeline should check ``prior.frame_indices[0]``). No model with
 at least two registered frames and ``min_points3D`` points raises :class:`FrontendError`.
+
+Concurrency: :meth:`ColmapFrontend.submit` runs windows on a pool of threads
+(``frontend.colmap_workers``; pycolmap releases the interpreter lock while COLMAP works), so
+the pipeline computes the next windows' priors while the current window's BA runs. The
+result of every window is the one that calls to :meth:`~ColmapFrontend.infer` in submission
+order would give: the only state shared between windows, the sequence's self-calibrated
+focal lengths, is kept in submission order (:class:`_FocalBoard`), and each window's own
+COLMAP work is single-threaded in deterministic mode.
 """
 
 from __future__ import annotations
@@ -44,7 +52,10 @@ from __future__ import annotations
 import logging
 import os
 import tempfile
+import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Optional
 
@@ -68,6 +79,80 @@ REFIX_MAX_ERROR_PX = 4.0  # points reprojecting worse after it are removed
 # 320x240, 4 and 6 of 25 frames registered) gave submaps whose camera paths were 13x and 23x
 # too long for their depth, and the chain of submaps inherited that.
 MAX_FOCAL_DEPARTURE = 2.0
+MAX_AUTO_WORKERS = 8  # frontend.colmap_workers = 0: one fewer than the cores, at most this
+
+
+class _FocalBoard:
+    """Every window's self-calibrated focal in submission order, shared by concurrent windows.
+
+    Window ``t`` publishes its own estimate (or None) as soon as its matching is done, then
+    reads the estimates of windows ``<= t``, waiting for the earlier ones; the earlier
+    windows were submitted first and publish before they wait on anything, so the wait ends.
+    A window that fails before its estimate publishes None (see ``ColmapFrontend._infer_ticket``).
+    """
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._next = 0
+        self._entries: dict[int, tuple[Optional[tuple[int, int]], Optional[float]]] = {}
+        self._closed = False
+
+    def reserve(self) -> int:
+        with self._cond:
+            t, self._next = self._next, self._next + 1
+            return t
+
+    def publish(self, ticket: int, size: Optional[tuple[int, int]], focal: Optional[float]) -> None:
+        """First call per ticket wins (a failing window publishes None in a finally)."""
+        with self._cond:
+            if ticket not in self._entries:
+                self._entries[ticket] = (size, focal)
+                self._cond.notify_all()
+
+    def sequence(self, ticket: int, size: tuple[int, int]) -> list[float]:
+        """The estimates of windows ``<= ticket`` since the last change of image size, in order."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._closed or all(t in self._entries for t in range(ticket + 1)))
+            if self._closed and not all(t in self._entries for t in range(ticket + 1)):
+                raise FrontendError("colmap frontend: stopped before an earlier window finished")
+            out = []
+            for t in range(ticket, -1, -1):
+                sz, f = self._entries[t]
+                if sz != size:
+                    break
+                if f is not None:
+                    out.append(f)
+            return out[::-1]
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+
+_LOG_LOCK = threading.Lock()
+_LOG_STATE = {"users": 0, "saved": 0}
+
+
+@contextmanager
+def _quiet_colmap(pycolmap):
+    """COLMAP's own (glog) progress lines are very chatty: errors only while any window runs,
+    unless COLMAP_VGGTGS_COLMAP_LOG is set (reference-counted: windows run concurrently)."""
+    if os.environ.get("COLMAP_VGGTGS_COLMAP_LOG"):
+        yield
+        return
+    with _LOG_LOCK:
+        if _LOG_STATE["users"] == 0:
+            _LOG_STATE["saved"] = pycolmap.logging.minloglevel
+            pycolmap.logging.minloglevel = 2
+        _LOG_STATE["users"] += 1
+    try:
+        yield
+    finally:
+        with _LOG_LOCK:
+            _LOG_STATE["users"] -= 1
+            if _LOG_STATE["users"] == 0:
+                pycolmap.logging.minloglevel = _LOG_STATE["saved"]
 
 
 class ColmapFrontend:
@@ -81,7 +166,7 @@ class ColmapFrontend:
                  min_registered_fraction: float = 0.8, max_retries: int = 2, min_points3D: int = 100,
                  refix_focal_departure: Optional[float] = None):
         """``splat``: odd side of the square each observation's depth is written to;
-        ``workdir``: keep COLMAP's files there (None: a temporary folder);
+        ``workdir``: keep COLMAP's files there, one sub-folder per window (None: a temporary folder);
         ``fix_self_calibrated_focal``: hold the homography focal fixed in COLMAP's BA
         (on fr1/rpy this registers fewer frames with worse rotations, so it is off);
         ``relaxed_init``: accept initial pairs with >= 50 inliers and >= 4 deg
@@ -113,33 +198,78 @@ class ColmapFrontend:
         # then do not depend on thread scheduling (with threads, even the image ids follow the
         # order in which extraction finishes)
         self.deterministic = bool(self.settings.colmap_deterministic)
-        self.focal_prior: Optional[float] = None  # the last window's self-calibrated focal (px)
-        self.sequence_focals: list[float] = []  # every window's homography focal so far (px)
-        self._sequence_size: Optional[tuple[int, int]] = None
+        self._board = _FocalBoard()  # the sequence's self-calibrated focals, in window order
+        self._local = threading.local()  # per-window state: ticket, self-calibrated focal
+        self._pool: Optional[ThreadPoolExecutor] = None
+        self._busy_lock = threading.Lock()
+        self.busy_seconds = 0.0  # summed wall time of every window's prior (all threads)
+
+    @property
+    def focal_prior(self) -> Optional[float]:
+        """The current window's self-calibrated focal (px), None before or without one."""
+        return getattr(self._local, "focal_prior", None)
+
+    @focal_prior.setter
+    def focal_prior(self, value: Optional[float]) -> None:
+        self._local.focal_prior = value
+
+    @property
+    def workers(self) -> int:
+        """Windows :meth:`submit` runs at the same time."""
+        n = int(self.settings.colmap_workers)
+        if n > 0:
+            return n
+        if not self.deterministic:  # each window already uses every core
+            return 1
+        return max(1, min(MAX_AUTO_WORKERS, (os.cpu_count() or 2) - 1))
 
     # ------------------------------------------------------------------
     def infer(self, frames: list[Frame], images: np.ndarray) -> WindowPrior:
         """Prior for one window; ``images`` [S, H, W, 3] float32 in [0, 1]."""
-        S, H, W = check_window(frames, images, min_frames=2)
-        if self.workdir is not None:
-            work = Path(self.workdir)
-            work.mkdir(parents=True, exist_ok=True)
-            return self._run(frames, images, work)
-        with tempfile.TemporaryDirectory(prefix="colmap_vggtgs_") as tmp:
-            return self._run(frames, images, Path(tmp))
+        return self._infer_ticket(self._board.reserve(), frames, images)
+
+    def submit(self, frames: list[Frame], images: np.ndarray) -> "Future[WindowPrior]":
+        """:meth:`infer` on the thread pool; the result is the one that calls to :meth:`infer`
+        in the order of the submissions would give (see the module docstring)."""
+        ticket = self._board.reserve()  # in the caller's thread: submission order is window order
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="colmap-window")
+        return self._pool.submit(self._infer_ticket, ticket, frames, images)
+
+    def close(self) -> None:
+        """Stop the pool: windows not started are cancelled, running ones finish."""
+        self._board.close()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def _infer_ticket(self, ticket: int, frames: list[Frame], images: np.ndarray) -> WindowPrior:
+        t0 = time.perf_counter()
+        self._local.ticket = ticket
+        self.focal_prior = None
+        try:
+            size = (int(images.shape[2]), int(images.shape[1]))
+        except (AttributeError, IndexError, TypeError):
+            size = None
+        try:
+            S, H, W = check_window(frames, images, min_frames=2)
+            if self.workdir is not None:
+                work = Path(self.workdir) / f"window_{ticket:03d}"
+                work.mkdir(parents=True, exist_ok=True)
+                return self._run(frames, images, work)
+            with tempfile.TemporaryDirectory(prefix="colmap_vggtgs_") as tmp:
+                return self._run(frames, images, Path(tmp))
+        finally:
+            self._board.publish(ticket, size, None)  # no-op when the window published its estimate
+            with self._busy_lock:
+                self.busy_seconds += time.perf_counter() - t0
 
     # ------------------------------------------------------------------
     def _run(self, frames: list[Frame], images: np.ndarray, work: Path) -> WindowPrior:
         import pycolmap
 
-        # COLMAP's own (glog) progress lines are very chatty; keep them unless debugging.
-        old_level = pycolmap.logging.minloglevel
-        if not os.environ.get("COLMAP_VGGTGS_COLMAP_LOG"):
-            pycolmap.logging.minloglevel = 2  # errors only
-        try:
+        with _quiet_colmap(pycolmap):
             return self._run_colmap(pycolmap, frames, images, work)
-        finally:
-            pycolmap.logging.minloglevel = old_level
 
     def _run_colmap(self, pycolmap, frames: list[Frame], images: np.ndarray, work: Path) -> WindowPrior:
         S, H, W = images.shape[:3]
@@ -355,18 +485,19 @@ class ColmapFrontend:
             hs = [np.asarray(g.H) for g in geoms
                   if len(g.inlier_matches) >= 50 and int(g.config) in (_PANORAMIC, _PLANAR_OR_PANORAMIC)]
             f = focal_from_homographies(hs, W, H)
-            if (W, H) != self._sequence_size:
-                self._sequence_size, self.sequence_focals = (W, H), []
             # one camera per sequence: the median over the windows so far is steadier than one
             # window's estimate (fr1/rpy: 253-275 px at 320x240), and it stands in for windows
             # without rotation-dominated pairs
-            if f is not None:
-                self.sequence_focals.append(f)
-            if not self.sequence_focals:
+            ticket = getattr(self._local, "ticket", None)
+            if ticket is None:  # called outside infer (tools, tests)
+                ticket = self._board.reserve()
+            self._board.publish(ticket, (W, H), f)
+            focals = self._board.sequence(ticket, (W, H))
+            if not focals:
                 logger.debug("colmap frontend: %d rotation-like pairs, keeping the default focal prior", len(hs))
                 return False
-            f_own, f = f, float(np.median(self.sequence_focals))
-            n = len(self.sequence_focals)
+            f_own, f = f, float(np.median(focals))
+            n = len(focals)
             if f_own is None:
                 how = f"from {n} earlier window(s) ({len(hs)} rotation-like pairs here)"
             else:
