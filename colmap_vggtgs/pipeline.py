@@ -356,7 +356,8 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
                 continue
             finally:
                 del images, fut
-            fill()  # the next windows start before this one's BA
+            if ahead > 1:
+                fill()  # the next windows start before this one's BA
             with timer.stage("ba"):  # in process: the BA itself; Ray: waiting for a free slot
                 while executor.pending() >= executor.capacity:
                     collect(executor.next_done())

@@ -111,9 +111,12 @@ class _FocalBoard:
 
     def sequence(self, ticket: int, size: tuple[int, int]) -> list[float]:
         """The estimates of windows ``<= ticket`` since the last change of image size, in order."""
+        def ready() -> bool:
+            return all(t in self._entries for t in range(ticket + 1))
+
         with self._cond:
-            self._cond.wait_for(lambda: self._closed or all(t in self._entries for t in range(ticket + 1)))
-            if self._closed and not all(t in self._entries for t in range(ticket + 1)):
+            self._cond.wait_for(lambda: self._closed or ready())
+            if not ready():
                 raise FrontendError("colmap frontend: stopped before an earlier window finished")
             out = []
             for t in range(ticket, -1, -1):
@@ -247,10 +250,8 @@ class ColmapFrontend:
         t0 = time.perf_counter()
         self._local.ticket = ticket
         self.focal_prior = None
-        try:
-            size = (int(images.shape[2]), int(images.shape[1]))
-        except (AttributeError, IndexError, TypeError):
-            size = None
+        shape = np.shape(images)
+        size = (int(shape[2]), int(shape[1])) if len(shape) == 4 else None  # check_window rejects others
         try:
             S, H, W = check_window(frames, images, min_frames=2)
             if self.workdir is not None:
@@ -488,9 +489,7 @@ class ColmapFrontend:
             # one camera per sequence: the median over the windows so far is steadier than one
             # window's estimate (fr1/rpy: 253-275 px at 320x240), and it stands in for windows
             # without rotation-dominated pairs
-            ticket = getattr(self._local, "ticket", None)
-            if ticket is None:  # called outside infer (tools, tests)
-                ticket = self._board.reserve()
+            ticket = self._local.ticket  # set by _infer_ticket, the only caller's caller
             self._board.publish(ticket, (W, H), f)
             focals = self._board.sequence(ticket, (W, H))
             if not focals:
