@@ -174,13 +174,19 @@ class GNASettings:
     u_tol: float = 1e-4  # convergence tolerance on u = log s
     min_selected: int = 50  # GNA fails (success=False) with fewer selected Gaussians on either side
     inlier_mahalanobis: float = 9.0  # a Gaussian "has a counterpart" if its best d^T S^-1 d is at most this
-    min_inlier_fraction: float = 0.6  # GNA fails when fewer Gaussians (weighted, worse direction) have one (synthetic: same scene 0.99, other scene 0.44)
+    # Loop verification: GNA "succeeds" when both hold at s* (worse direction, weighted).
+    # Synthetic: same scene 0.99 / 0.64, other scene 0.44 / 0.05; fr1/rpy (COLMAP frontend)
+    # true loops 0.24-0.80 / 0.30-0.65, consecutive submaps 0.13-0.74 / 0.17-0.63.
+    min_inlier_fraction: float = 0.2  # share of Gaussians with a counterpart (an overlap exists)
+    min_color_correlation: float = 0.15  # luminance correlation of the counterpart pairs (the same scene)
 
     def validate(self) -> None:
         _check(self.k_neighbors >= 1, "gna.k_neighbors must be >= 1")
         _check(self.refresh_rounds >= 1, "gna.refresh_rounds must be >= 1")
         _check(self.max_log_scale_step > 0 and self.verify_max_log_scale > 0, "gna scale bounds must be > 0")
         _check(len(self.tau_schedule) >= 1, "gna.tau_schedule needs at least one bandwidth")
+        _check(0 <= self.min_inlier_fraction <= 1, "gna.min_inlier_fraction must be in [0, 1]")
+        _check(-1 <= self.min_color_correlation <= 1, "gna.min_color_correlation must be in [-1, 1]")
 
 
 @dataclass
@@ -189,7 +195,7 @@ class LoopSettings:
     tau_r: float = 1.05  # retrieval distance threshold
     tau_L: float = 1000.0  # accept only if the GNA loss L* is at most this (paper value; with GNA's scene-radius
     # normalisation L* is about -8 for a true overlap and +16 for another scene, so here it only catches
-    # diverged runs: GNA "success" (inlier fraction >= gna.min_inlier_fraction) is what rejects wrong scenes)
+    # diverged runs: GNA "success" (gna.min_inlier_fraction, gna.min_color_correlation) rejects wrong scenes)
     tau_s: float = 0.20  # ... and |log(s*/s0)| at most this
     max_rotation_deg: float = 90.0  # reject bridges that disagree more with the sequential chain
     min_submap_gap: int = 2  # never match against the immediate predecessor

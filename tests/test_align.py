@@ -167,9 +167,9 @@ def _cand(q=3, m=0, qf=0, mf=6, d=0.5):
 def test_verifier_accepts_true_loop_and_rejects_other_scene(orbit, other):
     from colmap_vggtgs.align.loops import BridgeResult
 
-    A = gt_submap(orbit, list(range(0, 7)), 1.0, index=0)
-    B_true = gt_submap(orbit, list(range(6, 12)), 1.1, index=3)
-    B_other = gt_submap(other, list(range(6, 12)), 1.1, index=3)
+    A = gt_submap(orbit, list(range(0, 7)), 1.0, index=0, colors=True)
+    B_true = gt_submap(orbit, list(range(6, 12)), 1.1, index=3, colors=True)
+    B_other = gt_submap(other, list(range(6, 12)), 1.1, index=3, colors=True)
     settings = LoopSettings()
     results = {}
     for name, B in (("true", B_true), ("other", B_other)):
@@ -184,15 +184,33 @@ def test_verifier_accepts_true_loop_and_rejects_other_scene(orbit, other):
     assert good.loss <= settings.tau_L and good.delta_s <= settings.tau_s
     assert not bad.accepted, bad.reason
     assert bad.edge is None
-    assert good.gna.inlier_fraction > bad.gna.inlier_fraction + 0.3
+    # geometry alone does not tell the scenes apart (their surfaces meet along the bridge's
+    # anchor view); the colours of the counterpart pairs do
+    assert bad.gna.inlier_fraction >= GNA.min_inlier_fraction
+    assert bad.gna.color_correlation < GNA.min_color_correlation - 0.05
+    assert good.gna.color_correlation > bad.gna.color_correlation + 0.4
+    assert "colours correlate" in bad.reason
+
+
+def test_verifier_rejects_uncoloured_gaussians(orbit):
+    """Without colour (constant SH DC) the appearance check cannot pass: no loop rather than an
+    unverified one."""
+    from colmap_vggtgs.align.loops import BridgeResult
+
+    A = gt_submap(orbit, list(range(0, 7)), 1.0, index=0)
+    B = gt_submap(orbit, list(range(6, 12)), 1.1, index=3)
+    T, _ = camera_tied_from_views(A.cam_from_world[6], A.depth[6], B.cam_from_world[0], B.depth[0])
+    res = verify_loop(_cand(), BridgeResult(T, "vggt", 0, 6), A, B, T, GNA, LoopSettings())
+    assert res.gna.inlier_fraction > 0.9 and np.isnan(res.gna.color_correlation)
+    assert not res.accepted and not res.checks["gna_success"]
 
 
 def test_verifier_rotation_consistency_check(orbit):
     from colmap_vggtgs.align.loops import BridgeResult
     from scipy.spatial.transform import Rotation
 
-    A = gt_submap(orbit, list(range(0, 7)), 1.0, index=0)
-    B = gt_submap(orbit, list(range(6, 12)), 1.0, index=3)
+    A = gt_submap(orbit, list(range(0, 7)), 1.0, index=0, colors=True)
+    B = gt_submap(orbit, list(range(6, 12)), 1.0, index=3, colors=True)
     T, _ = camera_tied_from_views(A.cam_from_world[6], A.depth[6], B.cam_from_world[0], B.depth[0])
     flipped = Sim3(T.s, T.R @ Rotation.from_euler("y", 120, degrees=True).as_matrix(), T.t)
     res = verify_loop(_cand(), BridgeResult(T, "vggt", 0, 6), A, B, flipped, GNA, LoopSettings())

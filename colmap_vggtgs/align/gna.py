@@ -24,6 +24,12 @@ Implementation choices (the paper leaves them open; documented in ``GNASettings`
   ``u_tol``) because each fixed-neighbourhood solve is one ICP-like step.
 * The "normalised objective" used for the keep-if-improved test and reported as L* is
   L_GNA at the final bandwidth with neighbourhoods recomputed at the evaluated u.
+* Loop verification ("GNA succeeds") needs the geometry and the appearance to agree: at s*,
+  a share of the Gaussians has a counterpart (best squared Mahalanobis distance within
+  ``inlier_mahalanobis``), and the colours of those counterpart pairs correlate (weighted
+  Pearson correlation of the SH DC luminance, which an affine exposure change leaves alone).
+  Geometry alone does not separate another scene of similar layout: its surfaces coincide
+  with the reference's along the bridge's anchor view.
 """
 
 from __future__ import annotations
@@ -73,6 +79,7 @@ class GNAResult:
     spacing_src: float = 0.0  # m_B (source units)
     inlier_fraction: float = 0.0  # share of Gaussians with a counterpart at s_star (min of both directions)
     inlier_fraction_init: float = 0.0  # ... at s0
+    color_correlation: float = float("nan")  # luminance correlation of the counterpart pairs at s_star
     stages: list[GNAStage] = field(default_factory=list)
     message: str = ""
 
@@ -87,7 +94,9 @@ class GNAResult:
                 "mode": self.mode, "n_ref": self.n_ref, "n_src": self.n_src,
                 "reference_scale": self.reference_scale, "spacing_ref": self.spacing_ref,
                 "spacing_src": self.spacing_src, "inlier_fraction": self.inlier_fraction,
-                "inlier_fraction_init": self.inlier_fraction_init, "message": self.message,
+                "inlier_fraction_init": self.inlier_fraction_init,
+                "color_correlation": None if math.isnan(self.color_correlation) else self.color_correlation,
+                "message": self.message,
                 "ref_from_src": self.ref_from_src.to_dict()}
 
 
@@ -122,6 +131,7 @@ class _Selected:
     means: np.ndarray  # [M, 3] own frame
     covs: np.ndarray  # [M, 3, 3] own frame
     weights: np.ndarray  # [M]
+    luma: np.ndarray  # [M] luminance of the SH DC colour
 
 
 def _select(submap: SubmapResult, to_other: Sim3, other: SubmapResult, other_view: int,
@@ -147,7 +157,8 @@ def _select(submap: SubmapResult, to_other: Sim3, other: SubmapResult, other_vie
     else:
         n = np.zeros(len(idx))
     w = np.maximum(alpha[idx] ** 2 / (1.0 + np.log1p(np.maximum(n, 0.0))), 1e-6)
-    return _Selected(means[idx], covs, w)
+    rgb = g.sh_dc.detach().double().cpu().numpy()[idx] * _SH_C0 + 0.5
+    return _Selected(means[idx], covs, w, rgb @ _LUMA)
 
 
 def median_nn_spacing(points: np.ndarray) -> float:
@@ -164,6 +175,21 @@ def median_nn_spacing(points: np.ndarray) -> float:
 # Objective
 # ---------------------------------------------------------------------------
 _SYM = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+_SH_C0 = 0.28209479177387814  # degree-0 SH basis: colour = C0 * sh_dc + 0.5
+_LUMA = np.array([0.299, 0.587, 0.114])
+_MIN_PAIRS = 20  # fewer counterpart pairs than this: no colour correlation (nan)
+
+
+def _weighted_correlation(x: np.ndarray, y: np.ndarray, w: np.ndarray) -> float:
+    """Weighted Pearson correlation of [M] x and y (nan for fewer than _MIN_PAIRS or no spread)."""
+    if len(x) < _MIN_PAIRS:
+        return float("nan")
+    w = w / w.sum()
+    dx, dy = x - (w * x).sum(), y - (w * y).sum()
+    vx, vy = (w * dx * dx).sum(), (w * dy * dy).sum()
+    if not (vx > 1e-12 and vy > 1e-12):
+        return float("nan")
+    return float((w * dx * dy).sum() / math.sqrt(vx * vy))
 
 
 def _sym6(C: np.ndarray) -> np.ndarray:
@@ -208,6 +234,7 @@ class _Objective:
         self.p_b = ((src.means - c_b) / r) @ R.T  # [Nb, 3] R (mu - c_B) / r
         self.q_b = _sym6(R @ (src.covs / r ** 2) @ R.T)  # [Nb, 6]
         self.w_b = src.weights
+        self.luma_a, self.luma_b = ref.luma, src.luma
         self.log_ratio = log_spacing_ratio
         self._eye6 = np.array([1.0, 0, 0, 1.0, 0, 1.0])
         self._ba = None
@@ -227,6 +254,7 @@ class _Objective:
         _, i_ab = cKDTree(mb).query(self.mu_a, k=k_ab)  # [Na, k] into B
         i_ba = np.asarray(i_ba).reshape(len(mb), k_ba)
         i_ab = np.asarray(i_ab).reshape(len(self.mu_a), k_ab)
+        self._nn = (i_ba, i_ab)
         # B -> A: d = (mu_A[nn] - c_A) - e^u p_B ; S = Cov_A[nn] + e^2u Q_B + c I
         wn = self.w_a[i_ba]
         self._ba = (self.mu_a[i_ba] - self.c_a, self.p_b[:, None, :], self.cov_a[i_ba], self.q_b[:, None, :],
@@ -247,8 +275,9 @@ class _Objective:
         score = float((w_q * lse).sum() / w_q.sum())
         if not with_inliers:
             return score
-        inl = maha.min(1) <= st.inlier_mahalanobis
-        return score, float((w_q * inl).sum() / w_q.sum())
+        best = maha.argmin(1)
+        inl = maha[np.arange(len(best)), best] <= st.inlier_mahalanobis
+        return score, float((w_q * inl).sum() / w_q.sum()), best, inl
 
     def __call__(self, u: float, tau: float) -> float:
         s = math.exp(u)
@@ -256,18 +285,24 @@ class _Objective:
         l_ab = self._direction(self._ab, s, tau)
         return -l_ba - l_ab + self.settings.lambda_sp * (u - self.log_ratio) ** 2
 
-    def normalised(self, u: float) -> tuple[float, float]:
-        """(objective, inlier fraction) at the final bandwidth with neighbourhoods recomputed at u.
+    def normalised(self, u: float) -> tuple[float, float, float]:
+        """(objective, inlier fraction, colour correlation) at the final bandwidth with
+        neighbourhoods recomputed at u.
 
         The inlier fraction is the weighted share of selected Gaussians (the smaller of the two
         directions) whose best neighbour lies within ``inlier_mahalanobis`` (squared Mahalanobis
-        distance under S_ij)."""
+        distance under S_ij). The colour correlation is the smaller of the two directions'
+        weighted correlations of luminance between each inlier and its best neighbour."""
         self.refresh(u)
         tau = float(self.settings.tau_schedule[-1])
         s = math.exp(u)
-        l_ba, f_ba = self._direction(self._ba, s, tau, True)
-        l_ab, f_ab = self._direction(self._ab, s, tau, True)
-        return -l_ba - l_ab + self.settings.lambda_sp * (u - self.log_ratio) ** 2, min(f_ba, f_ab)
+        i_ba, i_ab = self._nn
+        l_ba, f_ba, best, inl = self._direction(self._ba, s, tau, True)
+        c_ba = _weighted_correlation(self.luma_b[inl], self.luma_a[i_ba[inl, best[inl]]], self.w_b[inl])
+        l_ab, f_ab, best, inl = self._direction(self._ab, s, tau, True)
+        c_ab = _weighted_correlation(self.luma_a[inl], self.luma_b[i_ab[inl, best[inl]]], self.w_a[inl])
+        corr = float("nan") if math.isnan(c_ba) or math.isnan(c_ab) else min(c_ba, c_ab)
+        return -l_ba - l_ab + self.settings.lambda_sp * (u - self.log_ratio) ** 2, min(f_ba, f_ab), corr
 
 
 # ---------------------------------------------------------------------------
@@ -347,28 +382,35 @@ def gna_refine(ref: SubmapResult, src: SubmapResult, init: Sim3, s0: Optional[fl
         stage.u_end = u
         result.stages.append(stage)
 
-    loss_star, inliers = obj.normalised(u)
-    loss_init, inliers_init = obj.normalised(u0)
+    loss_star, inliers, corr = obj.normalised(u)
+    loss_init, inliers_init, _ = obj.normalised(u0)
     result.s_star, result.loss, result.loss_init = math.exp(u), loss_star, loss_init
     result.inlier_fraction, result.inlier_fraction_init = inliers, inliers_init
-    # The inlier fraction is a loop-verification test (it rejects other scenes). Sequential
+    result.color_correlation = corr
+    # Inlier fraction and colour correlation are loop-verification tests (they reject other
+    # scenes, see the module docstring). Sequential
     # submaps are the same scene by construction and start from the camera-tied transform:
     # there the paper's rule alone applies (keep s* when it lowers the normalised objective).
     # On fr1/rpy (COLMAP frontend) requiring it kept s0 on every edge: keyframe ATE 4.52 cm,
     # against 4.34 cm without it.
     result.success = bool(np.isfinite(loss_star) and np.isfinite(loss_init)
-                          and (mode == "sequential" or inliers >= settings.min_inlier_fraction))
+                          and (mode == "sequential" or (inliers >= settings.min_inlier_fraction
+                                                        and corr >= settings.min_color_correlation)))
     result.improved = bool(result.success and loss_star < loss_init)
     keep = result.improved or (mode == "verify" and result.success)
     result.kept_scale = math.exp(u) if keep else s0
     result.ref_from_src = transform(math.log(result.kept_scale))
     if not (np.isfinite(loss_star) and np.isfinite(loss_init)):
         result.message = "objective not finite"
-    elif not result.success:
+    elif not result.success and not inliers >= settings.min_inlier_fraction:
         result.message = (f"only {inliers:.0%} of the Gaussians found a counterpart "
                           f"(need {settings.min_inlier_fraction:.0%})")
-    log.info("GNA %s %d <- %d: s0 %.4f -> s* %.4f (L %.3f -> %.3f, %d/%d Gaussians)%s", mode, ref.index,
-             src.index, s0, result.s_star, loss_init, loss_star, result.n_ref, result.n_src,
+    elif not result.success:
+        result.message = (f"the counterparts' colours correlate {corr:.2f} "
+                          f"(need {settings.min_color_correlation:.2f})")
+    log.info("GNA %s %d <- %d: s0 %.4f -> s* %.4f (L %.3f -> %.3f, %d/%d Gaussians, %.0f%% with a counterpart, "
+             "colour correlation %.2f)%s", mode, ref.index, src.index, s0, result.s_star, loss_init, loss_star,
+             result.n_ref, result.n_src, 100 * inliers, corr,
              "" if keep else " kept s0")
     return result
 
