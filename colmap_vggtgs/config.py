@@ -175,8 +175,8 @@ class GNASettings:
     min_selected: int = 50  # GNA fails (success=False) with fewer selected Gaussians on either side
     inlier_mahalanobis: float = 9.0  # a Gaussian "has a counterpart" if its best d^T S^-1 d is at most this
     # Loop verification: GNA "succeeds" when both hold at s* (worse direction, weighted).
-    # Synthetic: same scene 0.99 / 0.64, other scene 0.44 / 0.05; fr1/rpy (COLMAP frontend)
-    # true loops 0.24-0.80 / 0.30-0.65, consecutive submaps 0.13-0.74 / 0.17-0.63.
+    # Synthetic: same scene 0.99 / 0.64, other scene 0.41-0.51 / 0.02-0.06; fr1/rpy (COLMAP
+    # frontend) retrieved loops 0.24-0.78 / 0.30-0.65, consecutive submaps 0.13-0.74 / 0.17-0.63.
     min_inlier_fraction: float = 0.2  # share of Gaussians with a counterpart (an overlap exists)
     min_color_correlation: float = 0.15  # luminance correlation of the counterpart pairs (the same scene)
 

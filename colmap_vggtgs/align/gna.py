@@ -44,6 +44,7 @@ import torch
 
 from ..config import GNASettings
 from ..geometry import Sim3
+from ..render import SH_C0
 from ..types import SubmapResult
 from .init import camera_center
 
@@ -157,7 +158,7 @@ def _select(submap: SubmapResult, to_other: Sim3, other: SubmapResult, other_vie
     else:
         n = np.zeros(len(idx))
     w = np.maximum(alpha[idx] ** 2 / (1.0 + np.log1p(np.maximum(n, 0.0))), 1e-6)
-    rgb = g.sh_dc.detach().double().cpu().numpy()[idx] * _SH_C0 + 0.5
+    rgb = g.sh_dc.detach().double().cpu().numpy()[idx] * SH_C0 + 0.5  # degree-0 SH colour
     return _Selected(means[idx], covs, w, rgb @ _LUMA)
 
 
@@ -175,7 +176,6 @@ def median_nn_spacing(points: np.ndarray) -> float:
 # Objective
 # ---------------------------------------------------------------------------
 _SYM = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
-_SH_C0 = 0.28209479177387814  # degree-0 SH basis: colour = C0 * sh_dc + 0.5
 _LUMA = np.array([0.299, 0.587, 0.114])
 _MIN_PAIRS = 20  # fewer counterpart pairs than this: no colour correlation (nan)
 
@@ -402,12 +402,11 @@ def gna_refine(ref: SubmapResult, src: SubmapResult, init: Sim3, s0: Optional[fl
     result.ref_from_src = transform(math.log(result.kept_scale))
     if not (np.isfinite(loss_star) and np.isfinite(loss_init)):
         result.message = "objective not finite"
-    elif not result.success and not inliers >= settings.min_inlier_fraction:
-        result.message = (f"only {inliers:.0%} of the Gaussians found a counterpart "
-                          f"(need {settings.min_inlier_fraction:.0%})")
     elif not result.success:
-        result.message = (f"the counterparts' colours correlate {corr:.2f} "
-                          f"(need {settings.min_color_correlation:.2f})")
+        result.message = (f"only {inliers:.0%} of the Gaussians found a counterpart "
+                          f"(need {settings.min_inlier_fraction:.0%})" if inliers < settings.min_inlier_fraction
+                          else f"the counterparts' colours correlate {corr:.2f} "
+                               f"(need {settings.min_color_correlation:.2f})")
     log.info("GNA %s %d <- %d: s0 %.4f -> s* %.4f (L %.3f -> %.3f, %d/%d Gaussians, %.0f%% with a counterpart, "
              "colour correlation %.2f)%s", mode, ref.index, src.index, s0, result.s_star, loss_init, loss_star,
              result.n_ref, result.n_src, 100 * inliers, corr,
