@@ -203,7 +203,8 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         # 4. alignment, loops, pose graph -----------------------------------------------------
         runfolder.update_state(out_dir, stage="alignment")
         with timer.stage("alignment"):
-            world_from_submap, align_report = _align_submaps(submaps, source, settings, device, frontend_name)
+            world_from_submap, align_report = _align_submaps(submaps, source, settings, device, frontend_name,
+                                                             frontend)
 
         # 5. every-frame poses ------------------------------------------------------------------
         runfolder.update_state(out_dir, stage="tracking")
@@ -443,11 +444,16 @@ def _shrink_ba(holder: list) -> Callable[[], bool]:
     return shrink
 
 
-def _align_submaps(submaps: list[SubmapResult], source, settings: Settings, device, frontend_name: str):
-    """world_from_submap for every submap: sequential GNA edges + verified loops + pose graph."""
+def _align_submaps(submaps: list[SubmapResult], source, settings: Settings, device, frontend_name: str,
+                   frontend=None):
+    """world_from_submap for every submap: sequential GNA edges + verified loops + pose graph.
+
+    ``frontend``: the prior provider the caller passed to :func:`reconstruct`, if any; a VGGT
+    loop bridge reuses it (it may hold weights ``settings.frontend`` cannot resolve).
+    """
     from .globalmap import align_sequence
 
-    cache: dict = {}
+    cache: dict = {} if frontend is None else {"f": frontend}
 
     def factory():
         if frontend_name != "vggt":

@@ -143,6 +143,39 @@ def test_out_of_memory_is_retried_with_smaller_chunks(caplog):
         _retry_on_oom(lambda: (_ for _ in ()).throw(RuntimeError("unrelated")), _shrink_ba(holder), "test")
 
 
+def test_loop_bridges_reuse_the_frontend_the_run_was_given(monkeypatch, tmp_path):
+    """A VGGT frontend handed to reconstruct() (e.g. random weights) also builds the loop bridges.
+
+    Regression: the bridges rebuilt the frontend from settings, which has no weights to
+    resolve, and the run stopped at the first loop candidate with a WeightsError.
+    """
+    import colmap_vggtgs.globalmap as globalmap
+    from colmap_vggtgs.config import Settings
+    from colmap_vggtgs.errors import WeightsError
+    from colmap_vggtgs.pipeline import _align_submaps
+
+    monkeypatch.delenv("COLMAP_VGGTGS_VGGT_WEIGHTS", raising=False)
+    for var in ("HF_HUB_CACHE", "HUGGINGFACE_HUB_CACHE", "HF_HOME"):
+        monkeypatch.setenv(var, str(tmp_path / "no-cache"))
+    monkeypatch.setenv("HOME", str(tmp_path))  # no ~/.cache/huggingface either
+    captured = {}
+
+    def fake_align(submaps, source, settings, device, frontend_factory=None):
+        captured["factory"] = frontend_factory
+        return [], {}
+
+    monkeypatch.setattr(globalmap, "align_sequence", fake_align)
+    given = object()
+    settings = Settings().merged({"frontend": {"kind": "vggt"}})
+    _align_submaps([], None, settings, "cpu", "vggt", frontend=given)
+    assert captured["factory"]() is given
+    _align_submaps([], None, settings, "cpu", "colmap", frontend=given)
+    assert captured["factory"]() is None, "COLMAP loop bridges use matching, not a frontend"
+    _align_submaps([], None, settings, "cpu", "vggt")
+    with pytest.raises(WeightsError):
+        captured["factory"]()
+
+
 @pytest.mark.slow
 def test_failed_window_is_reported_and_the_run_goes_on(sequence_folder, tmp_path):
     from colmap_vggtgs.errors import FrontendError
