@@ -19,7 +19,7 @@ import numpy as np
 
 from . import runfolder
 from .camera import Camera
-from .config import Settings
+from .config import PRESETS, Settings
 from .errors import ColmapVggtgsError, FrontendError, InputError, OptimizationError
 from .geometry import Sim3
 from .types import Frame, SubmapResult
@@ -72,14 +72,11 @@ def resolve_device(name: str):
 
 
 # CPU-appropriate settings applied when the run is on the CPU (--device cpu, or --device auto
-# on a machine without a GPU), for every key the user did not set explicitly.
-CPU_AUTO = {
-    "input": {"max_size": 320},
-    "ba": {"iterations": 160, "views_per_iter": 4, "init_stride": 4, "densify_from": 40, "densify_until": 120,
-           "densify_every": 40},
-    "tracking": {"iterations": 30, "batch_size": 8},
-    "export": {"final_calibration_iterations": 60},
-}
+# on a machine without a GPU), for every key the user did not set explicitly (a preset's
+# values are not the user's: --preset paper on a CPU still runs CPU-sized). They are the
+# default preset's budgets, which were sized for the 2-core CPU first and then measured best
+# on the GPU too.
+CPU_AUTO = PRESETS["default"]
 
 
 def adapt_settings_for_cpu(settings: Settings, user_keys: set[tuple[str, str]]) -> Settings:

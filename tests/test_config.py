@@ -17,12 +17,15 @@ def test_paper_defaults():
 
 
 def test_presets_and_yaml_round_trip(tmp_path):
-    fast = Settings.from_preset("fast")
-    assert fast.ba.iterations < Settings().ba.iterations < Settings.from_preset("accurate").ba.iterations
+    default, paper = Settings.from_preset("default"), Settings.from_preset("paper")
+    assert paper.to_dict() | {"preset": "default"} == Settings().to_dict()  # paper = field defaults
+    assert default.ba.iterations < paper.ba.iterations and default.input.max_size < paper.input.max_size
     p = tmp_path / "c.yaml"
-    p.write_text(fast.to_yaml())
+    p.write_text(paper.to_yaml())
     again = Settings.from_yaml(p)
-    assert again.to_dict() == fast.to_dict()
+    assert again.to_dict() == paper.to_dict()
+    p.write_text("ba:\n  views_per_iter: 2\n")  # no preset named: the default one
+    assert Settings.from_yaml(p).input.max_size == default.input.max_size
     p.write_text("ba:\n  iterations: 77\n")
     assert Settings.from_yaml(p).ba.iterations == 77
 
@@ -58,7 +61,7 @@ def test_cpu_settings_fill_only_what_the_user_left_open(tmp_path):
 
     cfg = tmp_path / "c.yaml"
     cfg.write_text("ba:\n  iterations: 77\n")
-    args = build_parser().parse_args(["reconstruct", "in", "out", "--config", str(cfg),
+    args = build_parser().parse_args(["reconstruct", "in", "out", "--preset", "paper", "--config", str(cfg),
                                       "--set", "tracking.iterations=12"])
     settings, user_keys = _settings_from_args(args)
     assert {("ba", "iterations"), ("tracking", "iterations")} <= user_keys
@@ -66,7 +69,7 @@ def test_cpu_settings_fill_only_what_the_user_left_open(tmp_path):
     assert cpu.ba.iterations == 77 and cpu.tracking.iterations == 12
     assert cpu.input.max_size == CPU_AUTO["input"]["max_size"]
     assert cpu.ba.views_per_iter == CPU_AUTO["ba"]["views_per_iter"]
-    assert settings.input.max_size != CPU_AUTO["input"]["max_size"]  # the default is the GPU one
+    assert settings.input.max_size != CPU_AUTO["input"]["max_size"]  # the paper preset's 640 px
 
 
 def test_parse_set_items():
