@@ -39,7 +39,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from colmap_vggtgs.camera import Camera
+from colmap_vggtgs.camera import Camera, distort_normalized
 from colmap_vggtgs.config import ExportSettings
 from colmap_vggtgs.errors import ExportError
 from colmap_vggtgs.types import Frame, Gaussians
@@ -139,64 +139,53 @@ def _undistorted_bounds(camera: Camera) -> tuple[float, float, float, float]:
 def project_frame(points_world: np.ndarray, cam_from_world: np.ndarray, camera: Camera,
                   bounds: Optional[tuple[float, float, float, float]] = None
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Project world points [P, 3] into one frame.
+    """Project world points [P, 3] into one frame; only the points that land in the image.
 
-    Returns ``uv`` [P, 2] pixels (OpenCV convention, distorted; NaN where not ``inside``),
-    ``z`` [P] camera z-depth, and ``inside`` [P] bool: in front, inside the monotonic field of
-    view and inside the image. ``bounds`` (from ``_undistorted_bounds``) pre-culls points
-    clearly outside the image before the exact projection.
+    Returns ``idx`` [M] indices of the points in front of the camera, inside the distortion's
+    monotonic field of view and inside the image, their ``uv`` [M, 2] pixels (OpenCV convention,
+    distorted) and camera z-depth ``z`` [M]. ``bounds`` (from ``_undistorted_bounds``) pre-culls
+    points clearly outside the image before the exact projection. NumPy throughout (the export
+    projects every candidate into every keyframe: on full fr1/rpy 300k points x 285 frames).
     """
     T = np.asarray(cam_from_world, dtype=np.float64)
-    pc = points_world @ T[:3, :3].T + T[:3, 3]
+    # a contiguous R^T: NumPy's matmul with a transposed 3x3 view runs 4x slower on 300k points
+    pc = points_world @ np.ascontiguousarray(T[:3, :3].T) + T[:3, 3]
+    front = pc[:, 2] > 1e-6
+    idx, pc = np.flatnonzero(front), pc[front]
     z = pc[:, 2]
-    uv = np.full((len(pc), 2), np.nan)
-    inside = np.zeros(len(pc), dtype=bool)
-    cand = z > 1e-6
+    u, v = pc[:, 0] / z, pc[:, 1] / z
+    keep = u * u + v * v < camera.max_radius2()
     if bounds is not None:
-        zc = np.where(cand, z, 1.0)
-        u, v = pc[:, 0] / zc, pc[:, 1] / zc
-        cand &= (u >= bounds[0]) & (u <= bounds[1]) & (v >= bounds[2]) & (v <= bounds[3])
-    idx = np.nonzero(cand)[0]
-    if len(idx):
-        q, valid = camera.project(pc[idx])
-        ok = (valid & (q[:, 0] >= -0.5) & (q[:, 0] < camera.width - 0.5)
-              & (q[:, 1] >= -0.5) & (q[:, 1] < camera.height - 0.5))
-        uv[idx[ok]] = q[ok]
-        inside[idx[ok]] = True
-    return uv, z, inside
+        keep &= (u >= bounds[0]) & (u <= bounds[1]) & (v >= bounds[2]) & (v <= bounds[3])
+    idx, z, u, v = idx[keep], z[keep], u[keep], v[keep]
+    c = camera
+    ud, vd = distort_normalized(u, v, c.k1, c.k2, c.k3, c.p1, c.p2)  # plain arithmetic: NumPy in, NumPy out
+    uv = np.stack([c.fx * ud + c.cx, c.fy * vd + c.cy], axis=1)
+    ok = (uv[:, 0] >= -0.5) & (uv[:, 0] < c.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < c.height - 0.5)
+    return idx[ok], uv[ok], z[ok]
 
 
-def _visible_depth_map(uv: np.ndarray, z: np.ndarray, inside: np.ndarray, depth: np.ndarray,
-                       tol: float) -> np.ndarray:
-    """Visibility through a rendered depth map [H, W] (working resolution, 0 = no coverage)."""
+def _visible_depth_map(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, tol: float) -> np.ndarray:
+    """Which projections [M] agree with a rendered depth map [H, W] (working resolution, 0 = no coverage)."""
     H, W = depth.shape
-    vis = np.zeros(len(z), dtype=bool)
-    idx = np.nonzero(inside)[0]
-    if len(idx) == 0:
-        return vis
-    ix = np.clip(np.rint(uv[idx, 0]).astype(np.int64), 0, W - 1)
-    iy = np.clip(np.rint(uv[idx, 1]).astype(np.int64), 0, H - 1)
+    ix = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, W - 1)
+    iy = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, H - 1)
     d = depth[iy, ix].astype(np.float64)
-    ok = (d > 0) & np.isfinite(d) & (np.abs(z[idx] - d) <= tol * d)
-    vis[idx[ok]] = True
-    return vis
+    return (d > 0) & np.isfinite(d) & (np.abs(z - d) <= tol * d)
 
 
-def _visible_zbuffer(uv: np.ndarray, z: np.ndarray, inside: np.ndarray, width: int, height: int,
-                     tol: float, cell: int) -> np.ndarray:
-    """Visibility by a z-buffer of the centres themselves (fallback without rendered depth)."""
-    vis = np.zeros(len(z), dtype=bool)
-    idx = np.nonzero(inside)[0]
-    if len(idx) == 0:
-        return vis
+def _visible_zbuffer(uv: np.ndarray, z: np.ndarray, width: int, height: int, tol: float, cell: int) -> np.ndarray:
+    """Which projections [M] are nearest in their cell: a z-buffer of the centres themselves
+    (fallback without rendered depth)."""
+    if len(z) == 0:
+        return np.zeros(0, dtype=bool)
     gw = (width + cell - 1) // cell
-    cx = np.clip(((uv[idx, 0] + 0.5) // cell).astype(np.int64), 0, gw - 1)
-    cy = np.clip(((uv[idx, 1] + 0.5) // cell).astype(np.int64), 0, (height + cell - 1) // cell - 1)
+    cx = np.clip(((uv[:, 0] + 0.5) // cell).astype(np.int64), 0, gw - 1)
+    cy = np.clip(((uv[:, 1] + 0.5) // cell).astype(np.int64), 0, (height + cell - 1) // cell - 1)
     key = cy * gw + cx
     zmin = np.full(int(key.max()) + 1, np.inf)
-    np.minimum.at(zmin, key, z[idx])
-    vis[idx[z[idx] <= (1.0 + tol) * zmin[key]]] = True
-    return vis
+    np.minimum.at(zmin, key, z)
+    return z <= (1.0 + tol) * zmin[key]
 
 
 def _remove_outliers(points: np.ndarray, nb_neighbors: int, std_ratio: float) -> np.ndarray:
@@ -265,15 +254,14 @@ def select_points(
     bounds = [_undistorted_bounds(c) for c in cameras]
     for j, f in enumerate(observers):
         cam = cameras[camera_index[f]]
-        uv, z, inside = project_frame(pts, cam_from_world[f], cam, bounds[camera_index[f]])
+        idx, uv, z = project_frame(pts, cam_from_world[f], cam, bounds[camera_index[f]])
         if depths is not None:
-            vis = _visible_depth_map(uv, z, inside, depths[j], depth_tolerance)
+            vis = _visible_depth_map(uv, z, depths[j], depth_tolerance)
         else:
             cell = max(2, int(round(min(cam.width, cam.height) / 60)))
-            vis = _visible_zbuffer(uv, z, inside, cam.width, cam.height, depth_tolerance, cell)
-        nviews += vis
-        idx = np.nonzero(vis)[0]
-        per_obs.append((idx, uv[idx]))
+            vis = _visible_zbuffer(uv, z, cam.width, cam.height, depth_tolerance, cell)
+        nviews[idx[vis]] += 1
+        per_obs.append((idx[vis], uv[vis]))
     keep = np.nonzero(nviews >= min_views)[0]
     counts["visibility"] = int(len(keep))
     keep = keep[_remove_outliers(pts[keep], outlier_neighbors, outlier_std_ratio)]
@@ -395,18 +383,30 @@ def write_colmap_model(
     rec = pycolmap.Reconstruction()
     for ci, c in enumerate(exported):
         rec.add_camera_with_trivial_rig(to_pycolmap_camera(c, model, ci + 1))
-    tracks: list[list[tuple[int, int]]] = [[] for _ in range(len(xyz))]
+    obs_point, obs_image, obs_key = [], [], []  # one entry per observation: point, image id, keypoint
     for i, fr in enumerate(frames):
         local, uv = keypoints.get(i, (np.zeros(0, np.int64), np.zeros((0, 2))))
         image = pycolmap.Image(name=fr.name, keypoints=np.ascontiguousarray(uv, dtype=np.float64),
                                camera_id=int(cam_idx[i]) + 1, image_id=i + 1)
         rec.add_image_with_trivial_frame(image, _rigid3d(T[i]))
-        for k, p in enumerate(local):
-            tracks[p].append((i + 1, k))
+        obs_point.append(local)
+        obs_image.append(np.full(len(local), i + 1, dtype=np.int64))
+        obs_key.append(np.arange(len(local), dtype=np.int64))
+    # Tracks grouped by point with NumPy (a stable sort keeps each track in image order); the
+    # per-observation Python work left is one add_element with plain ints (3.4M on fr1/rpy).
+    if obs_point:
+        pt = np.concatenate(obs_point)
+        order = np.argsort(pt, kind="stable")
+        img_ids, key_ids = np.concatenate(obs_image)[order].tolist(), np.concatenate(obs_key)[order].tolist()
+        ends = np.cumsum(np.bincount(pt, minlength=len(xyz))).tolist()
+    else:
+        img_ids, key_ids, ends = [], [], [0] * len(xyz)
+    start = 0
     for p in range(len(xyz)):
         track = pycolmap.Track()
-        for image_id, k in tracks[p]:
-            track.add_element(image_id, k)
+        for j in range(start, ends[p]):
+            track.add_element(img_ids[j], key_ids[j])
+        start = ends[p]
         rec.add_point3D(xyz[p], track, rgb[p])
     rec.update_point_3d_errors()
 

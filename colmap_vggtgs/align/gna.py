@@ -109,7 +109,7 @@ def _visible_in_view(points_world: np.ndarray, cam_from_world: np.ndarray, subma
     """[N] bool: points (in ``submap``'s frame) projecting into supported pixels of its view."""
     cam = submap.camera
     T = np.asarray(cam_from_world, dtype=np.float64)
-    pc = points_world @ T[:3, :3].T + T[:3, 3]
+    pc = points_world @ np.ascontiguousarray(T[:3, :3].T) + T[:3, 3]  # contiguous: 4x faster matmul
     uv, ok = cam.project(pc)
     depth = np.asarray(submap.depth[view])
     H, W = depth.shape

@@ -46,7 +46,8 @@ class Sim3:
 
     def apply(self, x: np.ndarray) -> np.ndarray:
         """Transform points [..., 3]."""
-        return self.s * (np.asarray(x) @ self.R.T) + self.t
+        # a contiguous R^T: NumPy's matmul with a transposed 3x3 view is 4x slower on [N, 3]
+        return self.s * (np.asarray(x) @ np.ascontiguousarray(self.R.T)) + self.t
 
     def apply_cov(self, cov: np.ndarray) -> np.ndarray:
         """Transform covariances [..., 3, 3]: s^2 R S R^T."""
