@@ -79,6 +79,10 @@ class FrontendSettings:
     # a window whose best model registers fewer than this fraction of its frames fails (its
     # frames become non-keyframes, tracked against the neighbouring submaps)
     colmap_min_registered: float = 0.4
+    # frames of a window's model whose 3D points lie more than this factor off the window's median
+    # depth are dropped from it (misregistered: they become non-keyframes; 0: keep them). fr1/rpy:
+    # good frames within 0.5-2x of the median, the misregistered ones 20-25x nearer
+    colmap_max_depth_ratio: float = 10.0
     # compute the next windows' priors while the current window's BA runs (frontends that can:
     # the COLMAP frontend); the results are those of the one-by-one order
     overlap: bool = True
@@ -93,6 +97,8 @@ class FrontendSettings:
                "frontend.colmap_camera_model must be a COLMAP model name")
         _check(0.0 <= self.colmap_refix_focal, "frontend.colmap_refix_focal must be >= 0")
         _check(0.0 <= self.colmap_min_registered <= 1.0, "frontend.colmap_min_registered must be in [0, 1]")
+        _check(self.colmap_max_depth_ratio == 0 or self.colmap_max_depth_ratio > 1,
+               "frontend.colmap_max_depth_ratio must be > 1 (0: off)")
         _check(self.colmap_workers >= 0, "frontend.colmap_workers must be >= 0 (0: automatic)")
 
 
@@ -177,8 +183,10 @@ class GNASettings:
     inlier_mahalanobis: float = 9.0  # a Gaussian "has a counterpart" if its best d^T S^-1 d is at most this
     # Loop verification: GNA "succeeds" when both hold at s* (worse direction, weighted).
     # Synthetic: same scene 0.99 / 0.64, other scene 0.41-0.51 / 0.02-0.06; fr1/rpy (COLMAP
-    # frontend) retrieved loops 0.24-0.78 / 0.30-0.65, consecutive submaps 0.13-0.74 / 0.17-0.63.
-    min_inlier_fraction: float = 0.2  # share of Gaussians with a counterpart (an overlap exists)
+    # frontend) retrieved loops 0.16-0.78 / 0.30-0.65, consecutive submaps 0.13-0.74 / 0.17-0.63.
+    # share of Gaussians with a counterpart (an overlap exists; the colour check rejects other
+    # scenes): 0.15 keeps fr1/rpy's loop 4 <-> 2 (16 %) once window 6's misregistered frames are dropped
+    min_inlier_fraction: float = 0.15
     min_color_correlation: float = 0.15  # luminance correlation of the counterpart pairs (the same scene)
 
     def validate(self) -> None:

@@ -262,6 +262,27 @@ def test_colmap_refix_focal_keeps_the_model_when_the_fixed_focal_does_not_fit():
     assert fe._rank(rec) > fe._rank(far)
 
 
+def test_colmap_frames_at_an_outlying_depth_are_dropped():
+    """Frames SfM registered "inside" the scene (their points 10x nearer than the others') are
+    deregistered; a consistent model is left alone."""
+    import pycolmap
+
+    from colmap_vggtgs.frontend.colmap import drop_depth_outliers, frame_depths
+
+    rec, _ = _sfm_model(f_model=200.0)
+    assert drop_depth_outliers(rec, 4.0) == [] and rec.num_reg_images() == 10
+    for image_id in (4, 8):  # move two cameras 2.7 m forward, into the point cloud (2-4 m away)
+        img = rec.images[image_id]
+        M = img.cam_from_world().matrix().copy()
+        M[2, 3] -= 2.7
+        rec.frames[img.frame_id].rig_from_world = pycolmap.Rigid3d(np.ascontiguousarray(M))
+    d = frame_depths(rec)
+    assert d[4] < d[1] / 4 and d[8] < d[1] / 4
+    assert sorted(drop_depth_outliers(rec, 4.0)) == ["0003.png", "0007.png"]
+    assert rec.num_reg_images() == 8 and not rec.images[4].has_pose
+    assert drop_depth_outliers(rec, 4.0) == []
+
+
 def test_focal_from_homographies():
     from scipy.spatial.transform import Rotation
 

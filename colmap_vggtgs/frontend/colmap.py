@@ -355,6 +355,14 @@ class ColmapFrontend:
                 f"triangulated points (too few matches, blur, or too little parallax){why}")
         if self.focal_prior is not None and self.refix_focal_departure > 0:
             rec = self._refix_focal(pycolmap, rec)
+        if s.colmap_max_depth_ratio > 0:
+            dropped = drop_depth_outliers(rec, s.colmap_max_depth_ratio)
+            if dropped:
+                by_local = dict(zip(local_names, (f.name for f in frames)))
+                logger.warning("colmap frontend: %d frame(s) whose points lie over %gx off the window's median "
+                               "depth dropped from the model (misregistered; tracked as non-keyframes): %s",
+                               len(dropped), s.colmap_max_depth_ratio,
+                               ", ".join(by_local.get(n, n) for n in sorted(dropped)))
         n_min = max(2, int(np.ceil(s.colmap_min_registered * S)))
         if rec.num_reg_images() < n_min:
             # On fr1/rpy a 3-of-25 window became a submap whose camera path was 23x too long for
@@ -598,6 +606,42 @@ class ColmapFrontend:
         kept_frames = [frames[i] for i in keep]
         prior = build_prior(kept_frames, np.asarray(images)[keep], T, Ks, depth, conf, valid, source=self.name)
         return prior
+
+
+def frame_depths(rec) -> dict[int, float]:
+    """Median camera z-depth of the 3D points each registered image observes (image id -> depth)."""
+    out = {}
+    for image_id in rec.reg_image_ids():
+        img = rec.images[image_id]
+        R, t = img.cam_from_world().matrix()[:, :3], img.cam_from_world().matrix()[:, 3]
+        xyz = [rec.points3D[p.point3D_id].xyz for p in img.points2D if p.has_point3D()]
+        if xyz:
+            out[image_id] = float(np.median(np.asarray(xyz) @ R[2] + t[2]))
+    return out
+
+
+def drop_depth_outliers(rec, max_ratio: float) -> list[str]:
+    """Deregister images whose points sit at a depth ``max_ratio`` x off the window's median.
+
+    On fr1/rpy window 6 SfM registered 7 of 25 frames "inside" the scene: the points they see lie
+    at 0.04-0.05 units where the other frames see them at 0.9-1.0, and their poses were off by
+    2-4 cm; as keyframes they carried floaters into the submap and the alignment. Dropped here,
+    they become non-keyframes and are tracked against the submap instead (so a real close-up
+    dropped by mistake still gets a pose). Returns the names.
+    """
+    depths = frame_depths(rec)
+    if len(depths) < 3:
+        return []
+    ref = float(np.median(list(depths.values())))
+    if not ref > 0:
+        return []
+    bad = [i for i, d in depths.items() if not d > 0 or abs(np.log(d / ref)) > np.log(max_ratio)]
+    if len(depths) - len(bad) < 2:
+        return []
+    names = [rec.images[i].name for i in bad]
+    for i in bad:
+        rec.deregister_frame(rec.images[i].frame_id)
+    return names
 
 
 def _rank(rec) -> tuple[int, int]:
