@@ -159,10 +159,18 @@ class Camera:
         return max_radius2(self.k1, self.k2, self.k3)
 
     def project(self, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Project [N, 3] camera-frame points. Returns pixels [N, 2] and a validity mask [N]."""
-        pts = torch.as_tensor(np.asarray(points_cam, dtype=np.float64))
-        uv, valid = project_points(pts, torch.as_tensor(self.params()), self.max_radius2())
-        return uv.numpy(), valid.numpy()
+        """Project [N, 3] camera-frame points. Returns pixels [N, 2] and a validity mask [N].
+
+        The maths of :func:`project_points` in NumPy float64 (no torch round trip: the export
+        and GNA call it per keyframe on up to 300k points)."""
+        p = np.asarray(points_cam, dtype=np.float64)
+        z = p[..., 2]
+        valid = z > 1e-6
+        zs = np.where(valid, z, 1.0)
+        u, v = p[..., 0] / zs, p[..., 1] / zs
+        valid &= u * u + v * v < self.max_radius2()
+        ud, vd = distort_normalized(u, v, self.k1, self.k2, self.k3, self.p1, self.p2)
+        return np.stack([self.fx * ud + self.cx, self.fy * vd + self.cy], axis=-1), valid
 
     def unproject(self, pixels: np.ndarray) -> np.ndarray:
         """Normalised undistorted coordinates [N, 2] (x/z, y/z) of pixels [N, 2]."""

@@ -39,7 +39,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from colmap_vggtgs.camera import Camera, distort_normalized
+from colmap_vggtgs.camera import Camera
 from colmap_vggtgs.config import ExportSettings
 from colmap_vggtgs.errors import ExportError
 from colmap_vggtgs.types import Frame, Gaussians
@@ -144,25 +144,21 @@ def project_frame(points_world: np.ndarray, cam_from_world: np.ndarray, camera: 
     Returns ``idx`` [M] indices of the points in front of the camera, inside the distortion's
     monotonic field of view and inside the image, their ``uv`` [M, 2] pixels (OpenCV convention,
     distorted) and camera z-depth ``z`` [M]. ``bounds`` (from ``_undistorted_bounds``) pre-culls
-    points clearly outside the image before the exact projection. NumPy throughout (the export
-    projects every candidate into every keyframe: on full fr1/rpy 300k points x 285 frames).
+    points clearly outside the image before the exact projection (the export projects every
+    candidate into every keyframe: on full fr1/rpy 300k points x 285 frames).
     """
     T = np.asarray(cam_from_world, dtype=np.float64)
     # a contiguous R^T: NumPy's matmul with a transposed 3x3 view runs 4x slower on 300k points
     pc = points_world @ np.ascontiguousarray(T[:3, :3].T) + T[:3, 3]
     front = pc[:, 2] > 1e-6
     idx, pc = np.flatnonzero(front), pc[front]
-    z = pc[:, 2]
-    u, v = pc[:, 0] / z, pc[:, 1] / z
-    keep = u * u + v * v < camera.max_radius2()
     if bounds is not None:
-        keep &= (u >= bounds[0]) & (u <= bounds[1]) & (v >= bounds[2]) & (v <= bounds[3])
-    idx, z, u, v = idx[keep], z[keep], u[keep], v[keep]
-    c = camera
-    ud, vd = distort_normalized(u, v, c.k1, c.k2, c.k3, c.p1, c.p2)  # plain arithmetic: NumPy in, NumPy out
-    uv = np.stack([c.fx * ud + c.cx, c.fy * vd + c.cy], axis=1)
-    ok = (uv[:, 0] >= -0.5) & (uv[:, 0] < c.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < c.height - 0.5)
-    return idx[ok], uv[ok], z[ok]
+        u, v = pc[:, 0] / pc[:, 2], pc[:, 1] / pc[:, 2]
+        keep = (u >= bounds[0]) & (u <= bounds[1]) & (v >= bounds[2]) & (v <= bounds[3])
+        idx, pc = idx[keep], pc[keep]
+    uv, ok = camera.project(pc)
+    ok &= (uv[:, 0] >= -0.5) & (uv[:, 0] < camera.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < camera.height - 0.5)
+    return idx[ok], uv[ok], pc[ok, 2]
 
 
 def _visible_depth_map(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, tol: float) -> np.ndarray:

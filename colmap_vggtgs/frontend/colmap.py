@@ -613,10 +613,10 @@ def frame_depths(rec) -> dict[int, float]:
     out = {}
     for image_id in rec.reg_image_ids():
         img = rec.images[image_id]
-        R, t = img.cam_from_world().matrix()[:, :3], img.cam_from_world().matrix()[:, 3]
+        row_z = img.cam_from_world().matrix()[2]  # z_cam = row_z . (x, y, z, 1)
         xyz = [rec.points3D[p.point3D_id].xyz for p in img.points2D if p.has_point3D()]
         if xyz:
-            out[image_id] = float(np.median(np.asarray(xyz) @ R[2] + t[2]))
+            out[image_id] = float(np.median(np.asarray(xyz) @ row_z[:3] + row_z[3]))
     return out
 
 
