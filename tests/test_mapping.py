@@ -492,3 +492,39 @@ def test_anchor_carry_keeps_uncarriable_points_and_finite_gradients():
     moved.sum().backward()
     assert torch.isfinite(k1.grad).all() and torch.isfinite(T1.grad).all()
     assert k1.grad[0].abs() > 0  # the carried point does depend on the focal length
+
+
+def test_warm_up_runs_a_tiny_ba_and_leaves_the_random_state_alone():
+    from colmap_vggtgs.mapping.ba import warm_up
+
+    torch.manual_seed(123)
+    state = torch.get_rng_state()
+    np_state = np.random.get_state()[1].copy()
+    seconds = warm_up("cpu", BASettings(), 48, 36)
+    assert seconds > 0
+    assert torch.equal(torch.get_rng_state(), state)
+    assert np.array_equal(np.random.get_state()[1], np_state)
+
+
+def test_a_last_step_that_leaves_a_non_finite_parameter_is_undone(monkeypatch):
+    """The guard checks parameters at the start of the next iteration; after the last one,
+    run_submap_ba checks them once more."""
+    from colmap_vggtgs.mapping import ba as ba_mod
+
+    prior = _plane_prior(S=2, W=32, H=24, depth=2.0, f=25.0)
+    s = BASettings(iterations=2, init_stride=4, densify_every=0)
+    seen = {}
+    real_step = ba_mod.SubmapBA.step
+
+    def step(self):
+        terms = real_step(self)
+        if self.iteration == s.iterations:  # as if the last step had produced a NaN
+            seen["before"] = self._snapshot.tensors["gs.means"].clone()
+            with torch.no_grad():
+                self.params["means"][0, 0] = float("nan")
+        return terms
+
+    monkeypatch.setattr(ba_mod.SubmapBA, "step", step)
+    res = ba_mod.run_submap_ba(prior, s, "cpu")
+    assert torch.isfinite(res.gaussians.means).all()
+    assert torch.equal(res.gaussians.means, seen["before"].cpu())

@@ -12,11 +12,14 @@ One window prior in, one :class:`~colmap_vggtgs.types.SubmapResult` out:
 5. after the last iteration: the expected depth of every frame and, per Gaussian, the number
    of frames that see it.
 
-Numerical guard: each iteration whose loss is finite first stores a copy of all parameters
-and their optimizer moments. A non-finite loss restores the copy of the previous iteration
-(undoing the step that led there), a non-finite gradient skips the step; both multiply every
-learning rate by ``nan_lr_factor`` and are logged. After ``max_nan_reverts`` such events the
-BA stops at the last good state with status "degenerate".
+Numerical guard: each iteration whose loss and parameters are finite first stores a copy of
+all parameters and their optimizer moments. A non-finite loss or parameter restores the copy of
+the previous iteration (undoing the step that led there), a non-finite gradient skips the step;
+both multiply every learning rate by ``nan_lr_factor`` and are logged. After
+``max_nan_reverts`` such events the BA stops at the last good state with status "degenerate".
+A step that produces a non-finite parameter is caught by the next iteration's check (every
+projection culls a Gaussian with a non-finite mean, covariance or opacity, so that render is
+harmless) or, after the last iteration, by :func:`run_submap_ba`.
 """
 
 from __future__ import annotations
@@ -130,7 +133,8 @@ class SubmapBA:
         if s.optimize_exposure and n_exp > 0:
             groups.append({"params": [self.exp_a], "lr": s.lr_exposure, "weight_decay": 0.0, "name": "exp_a"})
             groups.append({"params": [self.exp_b], "lr": s.lr_exposure, "weight_decay": 0.0, "name": "exp_b"})
-        self.optimizer = torch.optim.AdamW(groups, eps=1e-15)
+        # fused: one kernel per group and step instead of one per moment update and tensor
+        self.optimizer = torch.optim.AdamW(groups, eps=1e-15, fused=True)
         self.stats = GradientStats(self.num_init, dev)
         self.rng = np.random.default_rng((s.seed, index))
         self.split_generator = torch.Generator(device=dev).manual_seed(int(s.seed) * 1000003 + index)
@@ -257,9 +261,8 @@ class SubmapBA:
     def step(self) -> LossTerms:
         """One optimisation iteration (render, loss, guard, AdamW step, densification).
 
-        The guard costs two host-device synchronisations per iteration: one reads the loss
-        terms with the finiteness of the parameters and of every gradient, one checks the
-        parameters after the step (so the next render never sees a non-finite parameter).
+        The guard reads the device once per iteration: the loss terms together with the
+        finiteness of every parameter (as the previous step left them) and of every gradient.
         """
         s = self.settings
         self.iteration += 1
@@ -268,34 +271,36 @@ class SubmapBA:
         self.optimizer.zero_grad(set_to_none=True)
         loss, terms_t, out = self.compute_loss(views)
         loss.backward()
-        with_grad = [(name, p) for name, p, _ in self._groups() if p.grad is not None]
-        flags = [self._params_finite_flag()] + [torch.isfinite(p.grad).all() for _, p in with_grad]
-        vals = torch.cat([terms_t, torch.stack(flags).float()]).tolist()  # the one read per iteration
+        groups = self._groups()
+        with_grad = [(name, p) for name, p, _ in groups if p.grad is not None]
+        flags = _finite_flags([p for _, p, _ in groups] + [p.grad for _, p in with_grad])
+        vals = torch.cat([terms_t, flags.to(terms_t.dtype)]).tolist()  # the one read per iteration
         terms = LossTerms(*vals[:4])
-        if not math.isfinite(terms.total) or vals[4] < 0.5:
+        params_ok = all(v > 0.5 for v in vals[4:4 + len(groups)])
+        if not math.isfinite(terms.total) or not params_ok:
             # the previous step led here: restore the state from before it
             what = f"loss {terms.total}" if not math.isfinite(terms.total) else "parameters"
             self._revert(f"non-finite {what} at iteration {it}")
             self._record(terms)
             return terms
-        bad = [name for (name, _), ok in zip(with_grad, vals[5:]) if ok < 0.5]
+        bad = [name for (name, _), ok in zip(with_grad, vals[4 + len(groups):]) if ok < 0.5]
         if bad:
             self.optimizer.zero_grad(set_to_none=True)
             self._lower_lr(f"non-finite gradient of {', '.join(bad)} at iteration {it}; step skipped")
             self._record(terms)
             return terms
-        # finite loss and parameters (checked after the previous step): the state to go back to
+        # finite loss and parameters: the state to go back to
         self._take_snapshot()
         if out.means2d.grad is not None and it <= s.densify_until:
             self.stats.accumulate(out.means2d.grad, out.radii, self.W, self.H)
         before = self._anchor_state()
         self.optimizer.step()
         self._follow_anchors(before)
-        if not self._params_finite():
-            self._revert(f"non-finite parameters after the step of iteration {it}")
-            self._record(terms)
-            return terms
         if s.densify_every > 0 and s.densify_from <= it <= s.densify_until and it % s.densify_every == 0:
+            if not self._params_finite():  # densification must not copy a non-finite Gaussian
+                self._revert(f"non-finite parameters after the step of iteration {it}")
+                self._record(terms)
+                return terms
             rep = densify_and_prune(self.params, self.optimizer, self.stats, self.scene_scale,
                                     s.densify_grad_threshold, s.densify_percent_dense, s.prune_opacity,
                                     s.prune_scale, s.max_gaussians, self.split_generator)
@@ -307,25 +312,58 @@ class SubmapBA:
         self._record(terms)
         return terms
 
+    def check_final_state(self) -> None:
+        """After the last iteration: undo a last step that left a non-finite parameter."""
+        if self._snapshot is not None and not self._params_finite():
+            self._revert(f"non-finite parameters after the step of iteration {self.iteration}")
+
     def _record(self, terms: LossTerms) -> None:
         self.loss_history.append(terms.total)
         self.term_history.append(terms)
 
     # -- numerical guard ------------------------------------------------------
-    def _params_finite_flag(self) -> torch.Tensor:
-        """0-d bool tensor on the device: every parameter is finite (no synchronisation)."""
-        flags = [torch.isfinite(p).all() for _, p, _ in self._groups() if p.numel() > 0]
-        return torch.stack(flags).all() if flags else torch.ones((), dtype=torch.bool, device=self.device)
-
     def _params_finite(self) -> bool:
-        return bool(self._params_finite_flag())
+        return bool(_finite_flags([p for _, p, _ in self._groups()]).all())
 
     def _take_snapshot(self) -> None:
+        """Copy every parameter and optimizer moment into the snapshot: one multi-tensor copy
+        into the previous snapshot's buffers while the shapes stay (between densifications),
+        fresh clones otherwise."""
+        srcs, dsts, fresh = [], [], False
+        snap = self._snapshot
         tensors, moments = {}, {}
         for name, p, _ in self._groups():
-            tensors[name] = p.detach().clone()
             st = self.optimizer.state.get(p, {})
-            moments[name] = {k: (v.clone() if torch.is_tensor(v) else v) for k, v in st.items()}
+            old_t = snap.tensors.get(name) if snap is not None else None
+            old_m = snap.moments.get(name, {}) if snap is not None else {}
+            if (old_t is None or old_t.shape != p.shape or old_m.keys() != st.keys()
+                    or any(torch.is_tensor(v) and (not torch.is_tensor(old_m[k]) or old_m[k].shape != v.shape
+                                                   or old_m[k].dtype != v.dtype) for k, v in st.items())):
+                fresh = True
+                break
+            tensors[name] = old_t
+            srcs.append(p.detach())
+            dsts.append(old_t)
+            moments[name] = {}
+            for k, v in st.items():
+                if torch.is_tensor(v):
+                    srcs.append(v)
+                    dsts.append(old_m[k])
+                moments[name][k] = old_m[k] if torch.is_tensor(v) else v
+        if fresh:
+            tensors, moments = {}, {}
+            for name, p, _ in self._groups():
+                tensors[name] = p.detach().clone()
+                st = self.optimizer.state.get(p, {})
+                moments[name] = {k: (v.clone() if torch.is_tensor(v) else v) for k, v in st.items()}
+        else:
+            by_dtype: dict = {}
+            for d, x in zip(dsts, srcs):
+                by_dtype.setdefault((d.dtype, d.device), ([], []))
+                by_dtype[(d.dtype, d.device)][0].append(d)
+                by_dtype[(d.dtype, d.device)][1].append(x)
+            for ds, xs in by_dtype.values():
+                torch._foreach_copy_(ds, xs)
         self._snapshot = _Snapshot(tensors, moments)
 
     def _revert(self, why: str) -> None:
@@ -406,6 +444,25 @@ class SubmapBA:
             status=status,
             message=message,
         )
+
+
+def _finite_flags(tensors: list[torch.Tensor]) -> torch.Tensor:
+    """[len(tensors)] bool on the device: each tensor is all finite (no synchronisation).
+
+    One multi-tensor L1 norm per dtype (a NaN or an infinity makes the norm non-finite; a
+    finite tensor's L1 norm overflows only past 3e38), instead of one check per tensor.
+    """
+    if not tensors:
+        return torch.ones(0, dtype=torch.bool)
+    out: list = [None] * len(tensors)
+    by_dtype: dict = {}
+    for i, t in enumerate(tensors):
+        by_dtype.setdefault(t.dtype, []).append(i)
+    for idx in by_dtype.values():
+        norms = torch._foreach_norm([tensors[i] for i in idx], 1)
+        for i, n in zip(idx, norms):
+            out[i] = n
+    return torch.isfinite(torch.stack([n.float() for n in out]))
 
 
 def _carry_means(X: torch.Tensor, k_from: torch.Tensor, T_from: torch.Tensor, k_to: torch.Tensor,
@@ -505,6 +562,7 @@ def run_submap_ba(prior: WindowPrior, settings: BASettings, device: torch.device
             if ba._snapshot is not None and not math.isfinite(terms.total):
                 ba._revert("final revert to the last good state")
             break
+    ba.check_final_state()
     if ba.device.type == "cuda":
         torch.cuda.synchronize(ba.device)
     t_opt = time.perf_counter() - t0
@@ -520,3 +578,38 @@ def run_submap_ba(prior: WindowPrior, settings: BASettings, device: torch.device
                 ba.loss_history[0] if ba.loss_history else float("nan"),
                 ba.loss_history[-1] if ba.loss_history else float("nan"))
     return res
+
+
+def warm_up(device: torch.device | str, settings: BASettings, width: int, height: int) -> float:
+    """Run a few iterations of a tiny two-frame BA at the working size on ``device``.
+
+    On CUDA the first BA of a run otherwise pays for the CUDA context, the Triton projection
+    kernels' compilation and gsplat's extension load (about 10 s on an H200); the pipeline calls
+    this on a background thread while it selects keyframes. Global random generators are left
+    as they were. Returns the seconds it took.
+    """
+    from dataclasses import replace
+
+    from ..camera import Camera
+
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(0)
+    S, H, W = 2, int(height), int(width)
+    f = 0.9 * max(W, H)
+    cam = Camera(W, H, f, f, (W - 1) / 2, (H - 1) / 2)
+    T = np.repeat(np.eye(4)[None], S, 0)
+    T[1, 0, 3] = 0.05
+    prior = WindowPrior(frame_indices=list(range(S)), names=[f"warm_up_{i}" for i in range(S)],
+                        images=rng.random((S, H, W, 3), dtype=np.float32), cam_from_world=T,
+                        K=np.repeat(cam.K()[None], S, 0), depth=np.full((S, H, W), 2.0, np.float32),
+                        confidence=None, valid=np.ones((S, H, W), bool), camera=cam, source="warm-up")
+    st = replace(settings, iterations=3, views_per_iter=0, densify_every=0, init_stride=max(settings.init_stride, 8))
+    dev = torch.device(device)
+    with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []):
+        ba = SubmapBA(prior, st, dev, index=999_999)  # a number no window has, for log lines
+        for _ in range(st.iterations):
+            ba.step()
+        ba.render_final()
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+    return time.perf_counter() - t0
