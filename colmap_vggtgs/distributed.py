@@ -341,28 +341,33 @@ class SubmapCache:
     """The last ``capacity`` submaps read back from their folders (least recently used out)."""
 
     def __init__(self, capacity: int = CACHE_SIZE) -> None:
+        import threading
+
         self.capacity = max(int(capacity), 1)
         self._items: OrderedDict[Path, SubmapResult] = OrderedDict()
+        self._lock = threading.RLock()  # the alignment prefetch thread reads submaps too
         self.loads = 0  # folders read so far (tests and logs)
 
     def get(self, folder: Path) -> SubmapResult:
         folder = Path(folder)
-        res = self._items.get(folder)
-        if res is not None:
-            self._items.move_to_end(folder)
-            return res
-        from .mapping.store import load_submap
+        with self._lock:
+            res = self._items.get(folder)
+            if res is not None:
+                self._items.move_to_end(folder)
+                return res
+            from .mapping.store import load_submap
 
-        res = load_submap(folder)
-        self.loads += 1
-        self.put(folder, res)
-        return res
+            res = load_submap(folder)
+            self.loads += 1
+            self.put(folder, res)
+            return res
 
     def put(self, folder: Path, res: SubmapResult) -> None:
-        self._items[Path(folder)] = res
-        self._items.move_to_end(Path(folder))
-        while len(self._items) > self.capacity:
-            self._items.popitem(last=False)
+        with self._lock:
+            self._items[Path(folder)] = res
+            self._items.move_to_end(Path(folder))
+            while len(self._items) > self.capacity:
+                self._items.popitem(last=False)
 
     def stored(self, res: SubmapResult, folder: Path) -> "StoredSubmap":
         """A :class:`StoredSubmap` for ``res`` (full or header) saved in ``folder``."""

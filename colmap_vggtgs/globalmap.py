@@ -2,12 +2,15 @@
 
 Entry: :func:`align_sequence` turns the list of submaps into ``world_from_submap``
 (one Sim(3) per submap, the first is the identity) and a report of every edge and
-loop candidate for the run summary.
+loop candidate for the run summary. :class:`AlignmentPrefetch` starts part of that work
+(retrieval features, sequential GNA links) on a background thread while the bundle
+adjustment of later windows still runs; the outcome is the same with or without it.
 """
 
 from __future__ import annotations
 
 import logging
+import time
 from typing import Any, Callable, Optional
 
 import numpy as np
@@ -20,17 +23,91 @@ from .types import SubmapResult
 log = logging.getLogger(__name__)
 
 
+class AlignmentPrefetch:
+    """Alignment work done ahead, on one background thread, while the submap stage runs.
+
+    The pipeline hands over each window's keyframe images as it loads them
+    (:meth:`add_images`: their retrieval features are extracted) and the outcome of every
+    window (:meth:`resolve`: its submap, or None when it failed). Once two successive
+    successful windows are known, the GNA link between them starts. :func:`align_sequence`
+    takes what is ready or running and computes the rest itself, so results do not depend on
+    it (every piece is deterministic).
+    """
+
+    def __init__(self, settings: Settings) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        from .align.retrieval import VLADDescriptor
+
+        self.settings = settings
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="colmap-vggtgs-align")
+        self._vlad = VLADDescriptor()  # only its feature parameters are used here
+        self._features: dict = {}  # frame index -> Future of [N, 128] RootSIFT
+        self._links: dict = {}  # (ref submap index, src submap index) -> Future of GNAResult
+        self._resolved: dict[int, Optional[SubmapResult]] = {}
+        self._next = 0  # the first window whose outcome is not known yet
+        self._prev: Optional[SubmapResult] = None  # the last successful window before _next
+        self.busy_seconds = 0.0  # time the background thread spent working
+
+    def _submit(self, fn, *args):
+        def timed():
+            t0 = time.perf_counter()
+            try:
+                return fn(*args)
+            finally:
+                self.busy_seconds += time.perf_counter() - t0
+
+        return self._pool.submit(timed)
+
+    def add_images(self, frame_indices, images) -> None:
+        """Extract the retrieval features of these keyframes ([S, H, W, 3] working-size RGB)."""
+        if not self.settings.loops.enabled:
+            return
+        for fi, im in zip(frame_indices, images):
+            if int(fi) not in self._features:
+                self._features[int(fi)] = self._submit(self._vlad.features, im)
+
+    def resolve(self, window: int, submap: Optional[SubmapResult]) -> None:
+        """Window ``window`` is done: ``submap`` is its result, or None if it has none."""
+        self._resolved[int(window)] = submap
+        while self._next in self._resolved:
+            cur = self._resolved.pop(self._next)
+            if cur is not None:
+                if self._prev is not None and _shares_keyframe(self._prev, cur):
+                    from .align.gna import align_consecutive
+
+                    self._links[(self._prev.index, cur.index)] = self._submit(
+                        align_consecutive, self._prev, cur, self.settings.gna)
+                self._prev = cur
+            self._next += 1
+
+    def link(self, ref: SubmapResult, src: SubmapResult):
+        """The Future of the GNA link ``ref <- src``, if it was started."""
+        return self._links.pop((ref.index, src.index), None)
+
+    def features(self, frame_index: int):
+        """The Future of one keyframe's retrieval features, if they were started."""
+        return self._features.get(int(frame_index))
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        self._features.clear()
+        self._links.clear()
+
+
 def _shares_keyframe(a: SubmapResult, b: SubmapResult) -> bool:
     return bool(set(a.frame_indices) & set(b.frame_indices))
 
 
 def align_sequence(submaps: list[SubmapResult], source, settings: Settings, device,
-                   frontend_factory: Optional[Callable[[], Any]] = None) -> tuple[list[Sim3], dict]:
+                   frontend_factory: Optional[Callable[[], Any]] = None,
+                   prefetch: Optional[AlignmentPrefetch] = None) -> tuple[list[Sim3], dict]:
     """world_from_submap for every submap, plus a report dict.
 
     ``source``: the FrameSource (to load keyframe images for retrieval and bridges).
     ``frontend_factory``: returns the frontend used for VGGT loop bridges (None: the
     COLMAP-style bridge by feature matching and absolute pose).
+    ``prefetch``: work already started for these submaps (same results, sooner).
     """
     from .align.gna import GNAResult, align_consecutive
     from .align.pose_graph import Edge, chain_from_edges, optimize_pose_graph
@@ -52,7 +129,8 @@ def align_sequence(submaps: list[SubmapResult], source, settings: Settings, devi
             entry.update(kind="gap", link=how)
         else:
             try:
-                g: GNAResult = align_consecutive(ref, src, settings.gna)
+                fut = prefetch.link(ref, src) if prefetch is not None else None
+                g: GNAResult = fut.result() if fut is not None else align_consecutive(ref, src, settings.gna)
                 rel = g.ref_from_src
                 entry.update(kind="gna" if settings.gna.enabled else "camera_tied", **g.to_dict())
             except AlignmentError as e:
@@ -65,7 +143,7 @@ def align_sequence(submaps: list[SubmapResult], source, settings: Settings, devi
         report["sequential"].append(entry)
     chain = chain_from_edges(n, edges)
 
-    loop_edges = _loops(submaps, source, settings, chain, report, frontend_factory)
+    loop_edges = _loops(submaps, source, settings, chain, report, frontend_factory, prefetch)
     if loop_edges:
         world = optimize_pose_graph(chain, edges + loop_edges, settings.pose_graph)
         report["pose_graph"] = {"nodes": n, "edges": len(edges) + len(loop_edges), "optimized": True}
@@ -119,24 +197,39 @@ def _median_depth(res: SubmapResult) -> float:
     return float(np.median(meds)) if meds else 0.0
 
 
-def _loops(submaps, source, settings: Settings, chain: list[Sim3], report: dict, frontend_factory):
+def _loops(submaps, source, settings: Settings, chain: list[Sim3], report: dict, frontend_factory,
+           prefetch: Optional[AlignmentPrefetch] = None):
     """Retrieval, bridge and GNA verification for every submap; accepted edges."""
     if not settings.loops.enabled or len(submaps) < settings.loops.min_submap_gap + 1:
         return []
     from .align.loops import colmap_bridge, verify_loop, vggt_bridge
     from .align.retrieval import VLADDescriptor, find_loop_candidates
 
-    images = [source.load_many(res.frame_indices) for res in submaps]
+    loaded: dict[int, np.ndarray] = {}
+
+    def images_of(k: int) -> np.ndarray:  # submap k's keyframe images, read when first needed
+        if k not in loaded:
+            loaded[k] = source.load_many(submaps[k].frame_indices)
+        return loaded[k]
+
     try:
         vlad = VLADDescriptor()
-        all_desc = vlad.fit_describe(np.concatenate(images))
+        feats = []
+        for k, res in enumerate(submaps):
+            futs = [prefetch.features(fi) if prefetch is not None else None for fi in res.frame_indices]
+            if any(f is None for f in futs):
+                ims = images_of(k)
+                feats += [f.result() if f is not None else vlad.features(im) for f, im in zip(futs, ims)]
+            else:
+                feats += [f.result() for f in futs]
+        all_desc = vlad.fit_describe_features(feats)
     except Exception as e:  # retrieval is best effort: no loops rather than no model
         log.warning("loop retrieval unavailable (%s); continuing without loop closure", e)
         return []
     desc, start = [], 0
-    for im in images:
-        desc.append(all_desc[start:start + len(im)])
-        start += len(im)
+    for res in submaps:
+        desc.append(all_desc[start:start + len(res.frame_indices)])
+        start += len(res.frame_indices)
     # The overlap keyframe duplicates the predecessor's last frame: never a query.
     exclude = [[0] if k > 0 else [] for k in range(len(submaps))]
     accepted = []
@@ -150,12 +243,12 @@ def _loops(submaps, source, settings: Settings, chain: list[Sim3], report: dict,
         front = frontend_factory() if frontend_factory is not None else None
         if front is not None and getattr(front, "name", "") == "vggt":
             frames = [source.frames[i] for i in query.frame_indices]
-            bridge = vggt_bridge(front.infer, frames, images[q], query, cand.query_frame,
+            bridge = vggt_bridge(front.infer, frames, images_of(q), query, cand.query_frame,
                                  source.frames[matched.frame_indices[cand.matched_frame]],
-                                 images[cand.matched_submap][cand.matched_frame], matched, cand.matched_frame)
+                                 images_of(cand.matched_submap)[cand.matched_frame], matched, cand.matched_frame)
         else:
-            bridge = colmap_bridge(query, images[q][cand.query_frame], cand.query_frame, matched,
-                                   images[cand.matched_submap][cand.matched_frame], cand.matched_frame)
+            bridge = colmap_bridge(query, images_of(q)[cand.query_frame], cand.query_frame, matched,
+                                   images_of(cand.matched_submap)[cand.matched_frame], cand.matched_frame)
         chain_mq = chain[cand.matched_submap].inverse() @ chain[q]
         res = verify_loop(cand, bridge, matched, query, chain_mq, settings.gna, settings.loops)
         report["loops"].append(res.to_dict())

@@ -157,6 +157,8 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         runfolder.update_state(out_dir, input=str(input_path.resolve()), complete=False, stage="frames",
                                device=str(device))
 
+        warm = _start_warm_up(device, settings) if device.type == "cuda" else None
+
         # 1. frames --------------------------------------------------------------------------
         from .io import read_frames
 
@@ -188,20 +190,31 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         runfolder.update_state(out_dir, stage="submaps", num_frames=len(frames), num_keyframes=len(keyframes),
                                num_windows=len(windows))
 
-        # 3. priors + submap BA ----------------------------------------------------------------
-        submaps, events, frontend_name = _run_submaps(frames, source, windows, settings, device, out_dir,
-                                                      resume, progress, timer, workers=workers,
-                                                      ray_address=ray_address, frontend=frontend)
-        frontend_name = frontend_name or state.get("frontend", "")
-        if not submaps:
-            raise OptimizationError("no window could be reconstructed (see run.log): "
-                                    "the frontend failed on every window")
+        if warm is not None:
+            with timer.stage("warm_up"):  # what is left of it after frames and keyframes
+                warm.join()
+        # 3. priors + submap BA (retrieval features and sequential GNA start alongside) ----------
+        from .globalmap import AlignmentPrefetch
 
-        # 4. alignment, loops, pose graph -----------------------------------------------------
-        runfolder.update_state(out_dir, stage="alignment")
-        with timer.stage("alignment"):
-            world_from_submap, align_report = _align_submaps(submaps, source, settings, device, frontend_name,
-                                                             frontend)
+        prefetch = AlignmentPrefetch(settings)
+        try:
+            submaps, events, frontend_name = _run_submaps(frames, source, windows, settings, device, out_dir,
+                                                          resume, progress, timer, workers=workers,
+                                                          ray_address=ray_address, frontend=frontend,
+                                                          prefetch=prefetch)
+            frontend_name = frontend_name or state.get("frontend", "")
+            if not submaps:
+                raise OptimizationError("no window could be reconstructed (see run.log): "
+                                        "the frontend failed on every window")
+
+            # 4. alignment, loops, pose graph -------------------------------------------------
+            runfolder.update_state(out_dir, stage="alignment")
+            with timer.stage("alignment"):
+                world_from_submap, align_report = _align_submaps(submaps, source, settings, device,
+                                                                 frontend_name, frontend, prefetch)
+        finally:
+            prefetch.close()
+            timer.timings["alignment_prefetch_task_total"] = prefetch.busy_seconds
 
         # 5. every-frame poses ------------------------------------------------------------------
         runfolder.update_state(out_dir, stage="tracking")
@@ -247,12 +260,35 @@ def _load_json(path: Path):
         return None
 
 
+def _start_warm_up(device, settings: Settings):
+    """A thread that warms the GPU up (CUDA context, kernel compilation) with a tiny BA at the
+    working size while frames and keyframes are read; best effort (a failure is logged, the
+    BA then pays the cost itself)."""
+    import threading
+
+    def run() -> None:
+        from .mapping.ba import warm_up
+
+        try:
+            W = settings.input.max_size or 640  # the frames' aspect is not known yet; 4:3 will do
+            H = 3 * W // 4
+            log.debug("GPU warm-up took %.1f s", warm_up(device, settings.ba, W, H))
+        except Exception as e:  # noqa: BLE001 - never fatal
+            log.debug("GPU warm-up failed (%s)", e)
+
+    t = threading.Thread(target=run, name="colmap-vggtgs-warm-up", daemon=True)
+    t.start()
+    return t
+
+
 def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: Path, resume: bool,
-                 progress: bool, timer: _Timer, workers: int = 1, ray_address=None, frontend=None):
+                 progress: bool, timer: _Timer, workers: int = 1, ray_address=None, frontend=None,
+                 prefetch=None):
     """Priors on the driver, bundle adjustment through an executor (in process, or Ray tasks
     with ``workers > 1`` / ``ray_address``: the frontend of window i+1 runs while the BA of
     window i does). Finished submaps come back as ``distributed.StoredSubmap``s: their
-    Gaussians and depth stay in ``OUT/submaps/NNN`` until a later stage reads them."""
+    Gaussians and depth stay in ``OUT/submaps/NNN`` until a later stage reads them.
+    ``prefetch`` (an ``AlignmentPrefetch``) is told every window's images and outcome."""
     from . import distributed
     from .frontend import make_frontend
     from .mapping.store import load_submap
@@ -278,6 +314,8 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
         if out.kind == "ba_failure":
             log.warning("window %d: bundle adjustment failed (%s); skipped", wi, out.message)
             events.append({"window": wi, "kind": "ba_failure", "message": out.message})
+            if prefetch is not None:
+                prefetch.resolve(wi, None)
             return
         if out.kind != "ok":
             log.warning("window %d is degenerate: %s", wi, out.message)
@@ -288,6 +326,8 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
                              "machine cannot see: with a multi-machine Ray cluster the output folder must be "
                              "on a filesystem shared by every node")
         done[wi] = cache.stored(out.header, folder)
+        if prefetch is not None:
+            prefetch.resolve(wi, done[wi])
         runfolder.update_state(out_dir, submaps_done=len(done), last_window=wi)
 
     todo = []  # windows to compute, in order
@@ -296,6 +336,8 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
         if resume and folder.is_dir():
             try:
                 done[wi] = cache.stored(load_submap(folder), folder)
+                if prefetch is not None:
+                    prefetch.resolve(wi, done[wi])
                 log.info("resume: submap %d loaded from %s", wi, folder)
                 overall.update(1)
                 continue
@@ -318,6 +360,8 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
             wframes = [frames[i] for i in windows[wi]]
             with timer.stage("load_images"):
                 images = np.stack([source.load(f) for f in wframes])
+            if prefetch is not None:
+                prefetch.add_images([f.index for f in wframes], images)
             fut = frontend.submit(wframes, images) if ahead > 1 else None
             queue.append((wi, wframes, images, fut))
 
@@ -350,6 +394,8 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
             except FrontendError as e:
                 log.warning("window %d: frontend failed (%s); its frames become non-keyframes", wi, e)
                 events.append({"window": wi, "kind": "frontend_failure", "message": str(e)})
+                if prefetch is not None:
+                    prefetch.resolve(wi, None)
                 overall.update(1)
                 continue
             finally:
@@ -442,7 +488,7 @@ def _shrink_ba(holder: list) -> Callable[[], bool]:
 
 
 def _align_submaps(submaps: list[SubmapResult], source, settings: Settings, device, frontend_name: str,
-                   frontend=None):
+                   frontend=None, prefetch=None):
     """world_from_submap for every submap: sequential GNA edges + verified loops + pose graph.
 
     ``frontend``: the prior provider the caller passed to :func:`reconstruct`, if any; a VGGT
@@ -461,7 +507,7 @@ def _align_submaps(submaps: list[SubmapResult], source, settings: Settings, devi
             cache["f"] = make_frontend(settings.frontend, device)
         return cache["f"]
 
-    return align_sequence(submaps, source, settings, device, frontend_factory=factory)
+    return align_sequence(submaps, source, settings, device, frontend_factory=factory, prefetch=prefetch)
 
 
 def _all_frame_poses(frames, source, submaps, world_from_submap, settings: Settings, device, progress: bool):

@@ -209,7 +209,8 @@ def main(argv: list[str] | None = None) -> int:
     peak_all = max(peaks.values()) if peaks else None
     lines.append(f"{'total':<16}{wall:>10.2f}{100.0:>8.1f}%{(f'{peak_all:.0f}' if peak_all else '-'):>15}")
     for k, v in busy.items():
-        what = {"frontend_task_total": "frontend threads", "ba_task_total": "BA workers"}.get(k, k)
+        what = {"frontend_task_total": "frontend threads", "ba_task_total": "BA workers",
+                "alignment_prefetch_task_total": "alignment thread"}.get(k, k)
         lines.append(f"({what}: {v:.1f} s of work, overlapped with the stages above)")
     lines.append(f"full FPS {n_frames / wall:.3f} ({n_frames} frames / {wall:.1f} s, frame reading included)   "
                  f"backend FPS {n_frames / max(wall - frontend_s, 1e-9):.3f} (without {frontend_s:.1f} s of prior inference"

@@ -319,3 +319,47 @@ def test_gap_between_submaps_is_linked_by_pose_continuity():
     assert rel.s == pytest.approx(want.s, rel=1e-12)
     np.testing.assert_allclose(rel.R, want.R, atol=1e-12)
     np.testing.assert_allclose(rel.t, want.t, atol=1e-12)
+
+
+def test_alignment_prefetch_gives_the_same_alignment(loop_seq, monkeypatch):
+    """Features and sequential links computed ahead on the background thread (windows resolved
+    out of order, one failed) give exactly the alignment computed on the spot, and the links
+    are not computed twice."""
+    import colmap_vggtgs.align.gna as gna_mod
+    from colmap_vggtgs.config import Settings
+    from colmap_vggtgs.globalmap import AlignmentPrefetch, align_sequence
+
+    windows = [list(range(k, min(k + 8, 40))) for k in range(0, 39, 7)]
+    scales = [1.0, 1.2, 0.9, 1.1, 0.8, 1.3]
+    subs = [gt_submap(loop_seq, w, s, index=k, colors=True) for k, (w, s) in enumerate(zip(windows, scales))]
+    # window 6 (index 6) failed in the frontend: the prefetch must still link 0..5 in order
+    settings = Settings().merged({"gna": {"max_gaussians": 2000}})
+
+    class Source:
+        frames = None
+
+        def load_many(self, idx):
+            return np.stack([loop_seq.images[i] for i in idx])
+
+    calls = []
+    real = gna_mod.align_consecutive
+    monkeypatch.setattr(gna_mod, "align_consecutive", lambda *a, **k: calls.append(1) or real(*a, **k))
+    world_a, rep_a = align_sequence(subs, Source(), settings, "cpu")
+    n_direct = len(calls)
+    assert n_direct == len(subs) - 1
+
+    calls.clear()
+    pre = AlignmentPrefetch(settings)
+    try:
+        for k, sm in enumerate(subs):
+            pre.add_images(sm.frame_indices, Source().load_many(sm.frame_indices))
+        for k in (1, 0, 3, 2, 6, 5, 4):  # out of order, like Ray workers finishing
+            pre.resolve(k, subs[k] if k < len(subs) else None)
+        world_b, rep_b = align_sequence(subs, Source(), settings, "cpu", prefetch=pre)
+    finally:
+        pre.close()
+    assert len(calls) == n_direct  # every link came from the prefetch, none twice
+    assert pre.busy_seconds > 0
+    assert rep_a["loops"] == rep_b["loops"] and rep_a["sequential"] == rep_b["sequential"]
+    for a, b in zip(world_a, world_b):
+        assert a.s == b.s and np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t)

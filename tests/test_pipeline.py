@@ -160,7 +160,7 @@ def test_loop_bridges_reuse_the_frontend_the_run_was_given(monkeypatch, tmp_path
     monkeypatch.setenv("HOME", str(tmp_path))  # no ~/.cache/huggingface either
     captured = {}
 
-    def fake_align(submaps, source, settings, device, frontend_factory=None):
+    def fake_align(submaps, source, settings, device, frontend_factory=None, prefetch=None):
         captured["factory"] = frontend_factory
         return [], {}
 

@@ -100,7 +100,16 @@ class VLADDescriptor:
 
     def fit_describe(self, images: np.ndarray | Sequence[np.ndarray]) -> np.ndarray:
         """``fit`` then ``describe`` the same images, extracting SIFT once. Returns [S, D]."""
-        descs = [root_sift(im, self.max_features)[1] for im in images]
+        return self.fit_describe_features([self.features(im) for im in images])
+
+    def features(self, image: np.ndarray) -> np.ndarray:
+        """The RootSIFT descriptors [N, 128] of one image, as ``fit`` and ``describe`` use them
+        (for callers that extract them ahead of time, e.g. while the bundle adjustment runs)."""
+        return root_sift(image, self.max_features)[1]
+
+    def fit_describe_features(self, descs: Sequence[np.ndarray]) -> np.ndarray:
+        """``fit_describe`` from per-image :meth:`features`. Returns [S, D]."""
+        descs = list(descs)
         self._fit_descs(descs)
         return np.stack([self._vlad(d) for d in descs], 0)
 
