@@ -355,7 +355,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "input": {"max_size": 320},
         "ba": {"iterations": 160, "views_per_iter": 4, "init_stride": 4, "densify_from": 40,
                "densify_until": 120, "densify_every": 40},
-        "tracking": {"iterations": 30, "batch_size": 8},
+        # the non-keyframes of a submap (about 40 on fr1/rpy) in one render call: at 320 px a GPU
+        # tracking iteration costs about the same for 8 or 64 frames (the CPU settings keep 8)
+        "tracking": {"iterations": 30, "batch_size": 64},
         "export": {"final_calibration_iterations": 60},
     },
     "paper": {},  # the paper's hyper-parameters (the dataclass defaults): 640 px, 550 BA iterations

@@ -75,8 +75,9 @@ def resolve_device(name: str):
 # on a machine without a GPU), for every key the user did not set explicitly (a preset's
 # values are not the user's: --preset paper on a CPU still runs CPU-sized). They are the
 # default preset's budgets, which were sized for the 2-core CPU first and then measured best
-# on the GPU too.
-CPU_AUTO = PRESETS["default"]
+# on the GPU too, with the CPU's tracking batch (the CPU renders frame after frame: a bigger
+# batch saves it nothing).
+CPU_AUTO = {**PRESETS["default"], "tracking": {**PRESETS["default"]["tracking"], "batch_size": 8}}
 
 
 def adapt_settings_for_cpu(settings: Settings, user_keys: set[tuple[str, str]]) -> Settings:
@@ -178,8 +179,12 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
             log.info("resume: %d keyframes and %d windows from %s", len(keyframes), len(windows), kf_path)
         else:
             with timer.stage("keyframes"):
-                with _progress(progress, len(frames), "keyframes") as bar:
-                    keyframes = select_keyframes(frames, source.load, settings.keyframes, progress=bar.update)
+                loader = source.sequential_loader(frames)  # decodes the next frames meanwhile
+                try:
+                    with _progress(progress, len(frames), "keyframes") as bar:
+                        keyframes = select_keyframes(frames, loader, settings.keyframes, progress=bar.update)
+                finally:
+                    loader.close()
             if len(keyframes) < 2:
                 raise InputError(f"fewer than two usable keyframes ({len(keyframes)}) in {len(frames)} frames: "
                                  "the camera must move; give more frames or a video with motion")

@@ -70,6 +70,12 @@ def test_cpu_settings_fill_only_what_the_user_left_open(tmp_path):
     assert cpu.input.max_size == CPU_AUTO["input"]["max_size"]
     assert cpu.ba.views_per_iter == CPU_AUTO["ba"]["views_per_iter"]
     assert settings.input.max_size != CPU_AUTO["input"]["max_size"]  # the paper preset's 640 px
+    # the default preset tracks a GPU batch of frames per render call; the CPU keeps 8
+    from colmap_vggtgs.config import Settings
+
+    default = Settings.from_preset("default")
+    assert default.tracking.batch_size == 64
+    assert adapt_settings_for_cpu(default, set()).tracking.batch_size == 8
 
 
 def test_parse_set_items():

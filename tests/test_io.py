@@ -46,6 +46,22 @@ def test_folder_natural_sort_timestamps_and_names(tmp_path):
     assert np.argmax(img[20, :, 1]) == 10  # frame10's column
 
 
+def test_sequential_loader_reads_ahead_and_returns_every_frame(tmp_path):
+    for i in range(12):
+        _save(tmp_path / f"{i:02d}.png", _img(i))
+    src = read_frames(tmp_path, InputSettings(max_size=0))
+    loader = src.sequential_loader(src.frames, ahead=3)
+    try:
+        got = [loader(f) for f in src.frames[:6]]  # in order: from the read-ahead
+        assert np.array_equal(loader(src.frames[9]), src.load(9))  # out of order: read on the spot
+        got += [loader(f) for f in src.frames[6:]]
+    finally:
+        loader.close()
+    for i, img in enumerate(got):
+        assert np.array_equal(img, src.load(i)), i
+        assert np.argmax(img[20, :, 1]) == i
+
+
 def test_numeric_stems_give_timestamps_and_stride(tmp_path):
     for t in ["0.5", "1.25", "2.0", "10.0", "3.5"]:
         _save(tmp_path / f"{t}.png", _img(1))

@@ -24,7 +24,7 @@ import re
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator, Optional, Sequence
+from typing import Callable, Iterable, Iterator, Optional, Sequence
 
 import numpy as np
 
@@ -113,6 +113,50 @@ class FrameSource:
         """Lazily yield ``(frame, image)`` for ``frames`` (default: all), in order."""
         for fr in (self.frames if frames is None else frames):
             yield fr, self.load(fr)
+
+    def sequential_loader(self, frames: Sequence[Frame], ahead: int = 8) -> Callable[[Frame], np.ndarray]:
+        """A :meth:`load` for a caller that reads ``frames`` once each, in this order (keyframe
+        selection): image files are decoded ``ahead`` frames in advance on threads (OpenCV
+        releases the interpreter lock). Video frames, and any call out of that order, are
+        read on the spot. Call ``.close()`` on the result when done."""
+        from collections import deque
+        from concurrent.futures import ThreadPoolExecutor
+
+        if self.kind == "video" or ahead <= 0:
+            loader = self.load
+            loader_close = lambda: None  # noqa: E731
+        else:
+            pool = ThreadPoolExecutor(max_workers=min(4, ahead), thread_name_prefix="colmap-vggtgs-read")
+            order = iter(list(frames))
+            pending: deque = deque()
+
+            def top_up() -> None:
+                while len(pending) < ahead:
+                    fr = next(order, None)
+                    if fr is None:
+                        return
+                    pending.append((fr.index, pool.submit(self.load, fr)))
+
+            def loader(frame: Frame) -> np.ndarray:
+                top_up()
+                if pending and pending[0][0] == frame.index:
+                    img = pending.popleft()[1].result()
+                    top_up()
+                    return img
+                return self.load(frame)
+
+            def loader_close() -> None:
+                pool.shutdown(wait=True, cancel_futures=True)
+                pending.clear()
+
+        class _Loader:
+            def __call__(self, frame: Frame) -> np.ndarray:
+                return loader(frame)
+
+            def close(self) -> None:
+                loader_close()
+
+        return _Loader()
 
     def load_many(self, frames: Sequence[Frame | int]) -> np.ndarray:
         """[S, H, W, 3] float32 stack of the given frames."""
