@@ -158,13 +158,14 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         runfolder.update_state(out_dir, input=str(input_path.resolve()), complete=False, stage="frames",
                                device=str(device))
 
-        warm = _start_warm_up(device, settings) if device.type == "cuda" else None
-
         # 1. frames --------------------------------------------------------------------------
         from .io import read_frames
 
         with timer.stage("read_frames"):
             source = read_frames(input_path, settings.input)
+        # the GPU warms up while keyframes are selected (OpenCV, which leaves the interpreter
+        # lock free; started during the frame listing it slowed that down 5x on an H100 box)
+        warm = _start_warm_up(device, settings, source.size) if device.type == "cuda" else None
         frames: list[Frame] = source.frames
         log.info("%d frames from %s at working resolution %dx%d", len(frames), input_path, *source.size)
 
@@ -265,9 +266,9 @@ def _load_json(path: Path):
         return None
 
 
-def _start_warm_up(device, settings: Settings):
+def _start_warm_up(device, settings: Settings, size: tuple[int, int]):
     """A thread that warms the GPU up (CUDA context, kernel compilation) with a tiny BA at the
-    working size while frames and keyframes are read; best effort (a failure is logged, the
+    working size ``(W, H)`` while keyframes are selected; best effort (a failure is logged, the
     BA then pays the cost itself)."""
     import threading
 
@@ -275,9 +276,7 @@ def _start_warm_up(device, settings: Settings):
         from .mapping.ba import warm_up
 
         try:
-            W = settings.input.max_size or 640  # the frames' aspect is not known yet; 4:3 will do
-            H = 3 * W // 4
-            log.debug("GPU warm-up took %.1f s", warm_up(device, settings.ba, W, H))
+            log.debug("GPU warm-up took %.1f s", warm_up(device, settings.ba, *size))
         except Exception as e:  # noqa: BLE001 - never fatal
             log.debug("GPU warm-up failed (%s)", e)
 
