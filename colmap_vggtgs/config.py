@@ -208,10 +208,16 @@ class LoopSettings:
     tau_s: float = 0.20  # ... and |log(s*/s0)| at most this
     max_rotation_deg: float = 90.0  # reject bridges that disagree more with the sequential chain
     min_submap_gap: int = 2  # never match against the immediate predecessor
+    # PnP inliers a gap link (successive submaps without a shared keyframe) needs from the feature
+    # bridge before pose continuity is used instead; below the loop bridges' 30 because the submaps
+    # are neighbours in time (fr1/rpy submaps 1 and 3, 28 inliers: continuity was 27 deg off the
+    # ground-truth relative rotation, the bridge 3.7 deg)
+    gap_min_inliers: int = 20
 
     def validate(self) -> None:
         _check(self.tau_s > 0 and self.tau_L > 0, "loops.tau_s and loops.tau_L must be > 0")
         _check(self.min_submap_gap >= 2, "loops.min_submap_gap must be >= 2")
+        _check(self.gap_min_inliers >= 6, "loops.gap_min_inliers must be >= 6 (PnP needs them)")
 
 
 @dataclass

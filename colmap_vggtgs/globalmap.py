@@ -122,7 +122,7 @@ def align_sequence(submaps: list[SubmapResult], source, settings: Settings, devi
         if not _shares_keyframe(ref, src):
             # A failed window, or an overlap keyframe the frontend could not register: link the
             # submaps through their nearest keyframes in time instead of breaking the trajectory.
-            rel, how = bridge_gap(ref, src, source)
+            rel, how = bridge_gap(ref, src, source, settings.loops.gap_min_inliers)
             log.warning("submaps %d and %d share no keyframe (a failed window or an unregistered overlap "
                         "frame); linked %s", ref.index, src.index, how)
             report["breaks"].append({"ref": ref.index, "src": src.index, "link": how})
@@ -155,13 +155,14 @@ def align_sequence(submaps: list[SubmapResult], source, settings: Settings, devi
     return world, report
 
 
-def bridge_gap(ref: SubmapResult, src: SubmapResult, source) -> tuple[Sim3, str]:
+def bridge_gap(ref: SubmapResult, src: SubmapResult, source, min_inliers: int = 20) -> tuple[Sim3, str]:
     """``ref_from_src`` for consecutive submaps without a shared keyframe, and how it was found.
 
     Uses ``ref``'s last keyframe and ``src``'s first (neighbours in time): first the feature
     bridge of loop closure (matches lifted with ``ref``'s rendered depth, PnP in ``src``'s frame,
-    scale from ``src``'s depth); if that fails, pose continuity: ``src``'s first camera is put on
-    ``ref``'s last camera, with the scale from the ratio of the two submaps' median rendered depths.
+    scale from ``src``'s depth; at least ``min_inliers`` PnP inliers); if that fails, pose
+    continuity: ``src``'s first camera is put on ``ref``'s last camera, with the scale from the
+    ratio of the two submaps' median rendered depths.
     """
     from .align.loops import colmap_bridge
     from .geometry import se3_inverse
@@ -171,7 +172,7 @@ def bridge_gap(ref: SubmapResult, src: SubmapResult, source) -> tuple[Sim3, str]
     why = ""
     try:
         imgs = source.load_many([int(ref.frame_indices[i_ref]), int(src.frame_indices[i_src])])
-        b = colmap_bridge(src, imgs[1], i_src, ref, imgs[0], i_ref)
+        b = colmap_bridge(src, imgs[1], i_src, ref, imgs[0], i_ref, min_inliers=min_inliers)
         if b.ok:
             return b.matched_from_query, f"by feature matching (frames {ref.frame_indices[i_ref]} and " \
                                          f"{src.frame_indices[i_src]}, {b.num_inliers} PnP inliers)"

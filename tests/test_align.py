@@ -363,3 +363,33 @@ def test_alignment_prefetch_gives_the_same_alignment(loop_seq, monkeypatch):
     assert rep_a["loops"] == rep_b["loops"] and rep_a["sequential"] == rep_b["sequential"]
     for a, b in zip(world_a, world_b):
         assert a.s == b.s and np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t)
+
+
+def test_gap_link_takes_a_feature_bridge_with_fewer_inliers_than_a_loop(monkeypatch):
+    """A gap link uses the feature bridge from loops.gap_min_inliers (20) PnP inliers on: the
+    submaps are neighbours in time, and pose continuity can be far off (27 deg on fr1/rpy)."""
+    from types import SimpleNamespace
+
+    import colmap_vggtgs.align.loops as loops_mod
+    from colmap_vggtgs.align.loops import BridgeResult
+    from colmap_vggtgs.config import LoopSettings
+    from colmap_vggtgs.globalmap import bridge_gap
+
+    found = Sim3(1.3, np.eye(3), np.array([0.1, 0.0, 0.0]))
+
+    def bridge_with_28_inliers(query, q_img, qf, matched, m_img, mf, *, min_inliers=30, **kw):
+        if 28 < min_inliers:
+            return BridgeResult(None, "colmap", qf, mf, 40, 28, f"PnP found 28 inliers (need {min_inliers})")
+        return BridgeResult(found, "colmap", qf, mf, 40, 28)
+
+    monkeypatch.setattr(loops_mod, "colmap_bridge", bridge_with_28_inliers)
+    ref = SimpleNamespace(frame_indices=[0, 4], cam_from_world=np.stack([np.eye(4)] * 2),
+                          depth=np.ones((2, 6, 8)))
+    src = SimpleNamespace(frame_indices=[9, 12], cam_from_world=np.stack([np.eye(4)] * 2),
+                          depth=np.ones((2, 6, 8)))
+    source = SimpleNamespace(load_many=lambda idx: np.zeros((len(idx), 6, 8, 3), np.float32))
+    rel, how = bridge_gap(ref, src, source, LoopSettings().gap_min_inliers)
+    assert "feature matching" in how and "28 PnP inliers" in how
+    assert rel is found
+    rel, how = bridge_gap(ref, src, source, 30)  # the loops' threshold: continuity instead
+    assert "continuity" in how and "need 30" in how
