@@ -22,15 +22,11 @@ log = logging.getLogger(__name__)
 
 
 def frame_submap_assignment(frames: Sequence[Frame], submaps: Sequence[SubmapResult]) -> np.ndarray:
-    """[N] index into ``submaps`` of the local submap of each frame: the one whose first
-    keyframe is the latest at or before the frame (paper, non-keyframe pose estimation)."""
-    starts = np.array([min(s.frame_indices) for s in submaps])
-    order = np.argsort(starts, kind="stable")
-    out = np.zeros(len(frames), dtype=np.int64)
-    for i in range(len(frames)):
-        k = np.searchsorted(starts[order], i, side="right") - 1
-        out[i] = order[max(k, 0)]
-    return out
+    """[N] index into ``submaps`` of the local submap of each frame, the one tracking used
+    (:func:`~colmap_vggtgs.tracking.submap_for_frame`)."""
+    from .tracking import submap_for_frame
+
+    return np.array([submap_for_frame(i, submaps) for i in range(len(frames))], dtype=np.int64)
 
 
 def export_camera(submaps: Sequence[SubmapResult], model: str) -> tuple[Camera, float]:

@@ -6,7 +6,9 @@ starting keyframe at or before it (not a merged map); with the Gaussians and cal
 fixed, its pose is optimised in SE(3) for ``TrackingSettings.iterations`` iterations.
 
 Per frame: the pose is initialised in the submap frame by interpolating the two neighbouring
-keyframes of that submap (SLERP on the rotation, linear on the camera centre, by timestamp),
+keyframes of that submap (SLERP on the rotation, linear on the camera centre, by timestamp;
+a frame outside its submap's keyframes, as a failed window leaves them, interpolates the
+sequence's neighbouring keyframes in the world frame instead),
 then refined by Adam on a left-multiplicative twist (as ``PoseParameters``, with separate
 rotation / translation step sizes and a coarse-to-fine pyramid) minimising the
 photometric L1 between the rendered image and the exposure-compensated frame
@@ -49,14 +51,27 @@ def keyframe_poses_from_submaps(submaps: Sequence[SubmapResult],
 
 
 def submap_for_frame(frame_index: int, submaps: Sequence[SubmapResult]) -> int:
-    """Index of the submap whose first keyframe is the latest at or before ``frame_index``
-    (submap 0 for frames before every keyframe)."""
+    """Index of the submap a non-keyframe is tracked against: the one whose first keyframe is
+    the latest at or before ``frame_index`` (submap 0 for frames before every keyframe).
+
+    Exception, for frames in a gap (a failed window leaves successive submaps without a shared
+    keyframe): a frame after that submap's last keyframe goes to the next submap when the next
+    one's first keyframe is nearer in frames. The earlier submap does not cover them: on fr1/rpy
+    frames 82-135 (window 2 failed) all stayed near keyframe 81's pose, a 27 deg jump at 136.
+    """
     best = 0
     best_first = None
     for k, sm in enumerate(submaps):
         first = min(sm.frame_indices)
         if first <= frame_index and (best_first is None or first >= best_first):
             best, best_first = k, first
+    last = max(submaps[best].frame_indices)
+    if best_first is not None and frame_index > last:
+        later = [(min(sm.frame_indices), k) for k, sm in enumerate(submaps) if min(sm.frame_indices) > frame_index]
+        if later:
+            nxt_first, nxt = min(later)
+            if nxt_first - frame_index < frame_index - last:
+                return nxt
     return best
 
 
@@ -232,6 +247,9 @@ def track_frames(frames: Sequence[Frame], load_image: Callable[[Frame], np.ndarr
             a = order[prev[-1]] if len(prev) else order[nxt[0]]
             T = np.asarray(sm.cam_from_world[a], np.float64)
             e = np.asarray(sm.exposure[a], np.float64)
+            T_gap = _gap_init(fr, kf_world, ts, world_from_submap[k])
+            if T_gap is not None:
+                T = T_gap
         todo.setdefault(k, []).append((pos, T, e))
     n_total = sum(len(v) for v in todo.values())
     done = 0
@@ -264,6 +282,24 @@ def track_frames(frames: Sequence[Frame], load_image: Callable[[Frame], np.ndarr
         log.info("tracked %d non-keyframes in %.1f s: photometric L1 %.4f -> %.4f (median)", n_total,
                  time.time() - t0, float(np.median(l0)), float(np.median(l1)))
     return out
+
+
+def _gap_init(frame: Frame, kf_world: Mapping[int, np.ndarray], ts: Mapping[int, float],
+              world_from_submap: Sim3) -> Optional[np.ndarray]:
+    """Initial pose (submap frame) of a frame outside its submap's keyframe span that has
+    keyframes on both sides in the sequence (a failed window's frames): the world poses of those
+    two keyframes, interpolated, brought into the submap. None when one side has none."""
+    before = [i for i in kf_world if i < frame.index]
+    after = [i for i in kf_world if i > frame.index]
+    if not before or not after:
+        return None
+    ia, ib = max(before), min(after)
+    ta, tb = ts.get(ia, ia), ts.get(ib, ib)
+    alpha = (frame.timestamp - ta) / (tb - ta) if tb != ta else 0.5
+    if not np.isfinite(alpha):
+        alpha = (frame.index - ia) / max(ib - ia, 1)
+    T_world = interpolate_pose(kf_world[ia], kf_world[ib], alpha)
+    return world_from_submap.inverse().transform_cam_from_world(T_world)
 
 
 def _load(load_image, frame: Frame, camera: Camera) -> np.ndarray:

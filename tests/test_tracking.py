@@ -71,6 +71,15 @@ def test_submap_choice_and_keyframe_poses():
     s0 = _submap_stub([0, 3, 6], 0)
     s1 = _submap_stub([6, 9, 12], 1)
     assert [submap_for_frame(i, [s0, s1]) for i in (0, 2, 5, 6, 7, 20)] == [0, 0, 0, 1, 1, 1]
+    # a failed window between them: frames of the gap go to the nearer submap in frames
+    s2 = _submap_stub([30, 33, 36], 2)
+    assert [submap_for_frame(i, [s0, s1, s2]) for i in (12, 13, 20, 21, 22, 29, 40)] == [1, 1, 1, 1, 2, 2, 2]
+    from colmap_vggtgs.finalize import frame_submap_assignment
+    from colmap_vggtgs.types import Frame
+
+    frames = [Frame(index=i, name=str(i), path=None, timestamp=float(i)) for i in range(41)]
+    assert list(frame_submap_assignment(frames, [s0, s1, s2])) == [submap_for_frame(i, [s0, s1, s2])
+                                                                   for i in range(41)]
     G = [Sim3(), Sim3(2.0, np.eye(3), np.array([1.0, 0, 0]))]
     kf = keyframe_poses_from_submaps([s0, s1], G)
     # the overlap keyframe 6 takes the later submap's pose (its identity, moved by G_1)
@@ -90,6 +99,32 @@ def test_interpolate_pose_slerp_and_centres():
     assert rotation_angle_deg(T[:3, :3]) == pytest.approx(10.0, abs=1e-9)
     assert np.allclose(-T[:3, :3].T @ T[:3, 3], [0.25, 0, 0], atol=1e-12)
     assert np.allclose(interpolate_pose(Ta, Tb, 0.0), Ta) and np.allclose(interpolate_pose(Ta, Tb, 1.0), Tb)
+
+
+def test_frames_of_a_failed_window_start_from_the_world_keyframes_around_them():
+    """Submaps 0 (keyframes 0, 4) and 1 (keyframes 20, 24) share no keyframe: frames 5-19 lie
+    outside both submaps' keyframes. Each starts (tracking disabled: stays) at the interpolation
+    of the world poses of keyframes 4 and 20, not at one submap's last or first keyframe."""
+    from scipy.spatial.transform import Rotation
+
+    def pose(deg, x):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_euler("y", deg, degrees=True).as_matrix()
+        T[:3, 3] = [x, 0, 0]
+        return T
+
+    s0 = _submap_stub([0, 4], 0, np.stack([pose(0, 0), pose(5, 0.1)]))
+    s1 = _submap_stub([20, 24], 1, np.stack([pose(0, 0), pose(4, 0.1)]))
+    G = [Sim3(), Sim3(0.8, Rotation.from_euler("y", 30, degrees=True).as_matrix(), np.array([0.3, 0, 0.1]))]
+    frames = [Frame(i, f"{i}.png", None, float(i)) for i in range(25)]
+    out = track_frames(frames, lambda f: None, None, [s0, s1], G, TrackingSettings(enabled=False))
+    kf4 = G[0].transform_cam_from_world(s0.cam_from_world[1])
+    kf20 = G[1].transform_cam_from_world(s1.cam_from_world[0])
+    for i in (5, 10, 12, 13, 19):  # both halves of the gap, whichever submap tracks them
+        assert np.allclose(out[i], interpolate_pose(kf4, kf20, (i - 4) / 16), atol=1e-9), i
+    # the rotation goes smoothly across the gap: no jump where the tracking submap changes
+    steps = [rotation_angle_deg(out[i + 1][:3, :3] @ out[i][:3, :3].T) for i in range(4, 20)]
+    assert max(steps) < 1.01 * min(steps) + 1e-6
 
 
 def test_track_frames_without_refinement_interpolates_in_world():
