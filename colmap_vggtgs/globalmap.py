@@ -218,11 +218,8 @@ def _loops(submaps, source, settings: Settings, chain: list[Sim3], report: dict,
         feats = []
         for k, res in enumerate(submaps):
             futs = [prefetch.features(fi) if prefetch is not None else None for fi in res.frame_indices]
-            if any(f is None for f in futs):
-                ims = images_of(k)
-                feats += [f.result() if f is not None else vlad.features(im) for f, im in zip(futs, ims)]
-            else:
-                feats += [f.result() for f in futs]
+            ims = images_of(k) if None in futs else [None] * len(futs)  # read only what was not prefetched
+            feats += [f.result() if f is not None else vlad.features(im) for f, im in zip(futs, ims)]
         all_desc = vlad.fit_describe_features(feats)
     except Exception as e:  # retrieval is best effort: no loops rather than no model
         log.warning("loop retrieval unavailable (%s); continuing without loop closure", e)

@@ -225,6 +225,7 @@ def track_frames(frames: Sequence[Frame], load_image: Callable[[Frame], np.ndarr
     out = np.zeros((N, 4, 4))
     todo: dict[int, list[tuple[int, np.ndarray, np.ndarray]]] = {}  # submap -> (pos, init T_sub, expo)
     ts = {f.index: f.timestamp for f in frames}
+    kf_sorted = sorted(kf_world)
     for pos, fr in enumerate(frames):
         if fr.index in kf_world:
             out[pos] = kf_world[fr.index]
@@ -237,17 +238,14 @@ def track_frames(frames: Sequence[Frame], load_image: Callable[[Frame], np.ndarr
         nxt = np.nonzero(kfi > fr.index)[0]
         if len(prev) and len(nxt):
             a, b = order[prev[-1]], order[nxt[0]]
-            ta, tb = ts.get(sm.frame_indices[a], sm.frame_indices[a]), ts.get(sm.frame_indices[b], sm.frame_indices[b])
-            alpha = (fr.timestamp - ta) / (tb - ta) if tb != ta else 0.5
-            if not np.isfinite(alpha):
-                alpha = (fr.index - sm.frame_indices[a]) / max(sm.frame_indices[b] - sm.frame_indices[a], 1)
+            alpha = _fraction(fr, int(sm.frame_indices[a]), int(sm.frame_indices[b]), ts)
             T = interpolate_pose(sm.cam_from_world[a], sm.cam_from_world[b], alpha)
             e = np.asarray(sm.exposure[a], np.float64)
         else:
             a = order[prev[-1]] if len(prev) else order[nxt[0]]
             T = np.asarray(sm.cam_from_world[a], np.float64)
             e = np.asarray(sm.exposure[a], np.float64)
-            T_gap = _gap_init(fr, kf_world, ts, world_from_submap[k])
+            T_gap = _gap_init(fr, kf_sorted, kf_world, ts, world_from_submap[k])
             if T_gap is not None:
                 T = T_gap
         todo.setdefault(k, []).append((pos, T, e))
@@ -284,21 +282,27 @@ def track_frames(frames: Sequence[Frame], load_image: Callable[[Frame], np.ndarr
     return out
 
 
-def _gap_init(frame: Frame, kf_world: Mapping[int, np.ndarray], ts: Mapping[int, float],
-              world_from_submap: Sim3) -> Optional[np.ndarray]:
-    """Initial pose (submap frame) of a frame outside its submap's keyframe span that has
-    keyframes on both sides in the sequence (a failed window's frames): the world poses of those
-    two keyframes, interpolated, brought into the submap. None when one side has none."""
-    before = [i for i in kf_world if i < frame.index]
-    after = [i for i in kf_world if i > frame.index]
-    if not before or not after:
-        return None
-    ia, ib = max(before), min(after)
+def _fraction(frame: Frame, ia: int, ib: int, ts: Mapping[int, float]) -> float:
+    """Where ``frame`` lies between frames ``ia`` and ``ib`` (0 at ia, 1 at ib): by timestamp,
+    by index when the timestamps do not tell."""
     ta, tb = ts.get(ia, ia), ts.get(ib, ib)
     alpha = (frame.timestamp - ta) / (tb - ta) if tb != ta else 0.5
-    if not np.isfinite(alpha):
-        alpha = (frame.index - ia) / max(ib - ia, 1)
-    T_world = interpolate_pose(kf_world[ia], kf_world[ib], alpha)
+    return alpha if np.isfinite(alpha) else (frame.index - ia) / max(ib - ia, 1)
+
+
+def _gap_init(frame: Frame, kf_sorted: Sequence[int], kf_world: Mapping[int, np.ndarray],
+              ts: Mapping[int, float], world_from_submap: Sim3) -> Optional[np.ndarray]:
+    """Initial pose (submap frame) of a frame outside its submap's keyframe span that has
+    keyframes on both sides in the sequence (a failed window's frames): the world poses of those
+    two keyframes (``kf_sorted``: their indices, sorted), interpolated, brought into the
+    submap. None when one side has none."""
+    from bisect import bisect_left
+
+    j = bisect_left(kf_sorted, frame.index)
+    if j == 0 or j == len(kf_sorted):
+        return None
+    ia, ib = kf_sorted[j - 1], kf_sorted[j]
+    T_world = interpolate_pose(kf_world[ia], kf_world[ib], _fraction(frame, ia, ib, ts))
     return world_from_submap.inverse().transform_cam_from_world(T_world)
 
 

@@ -24,7 +24,7 @@ import re
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Iterator, Optional, Sequence
+from typing import Iterable, Iterator, Optional, Sequence
 
 import numpy as np
 
@@ -114,54 +114,51 @@ class FrameSource:
         for fr in (self.frames if frames is None else frames):
             yield fr, self.load(fr)
 
-    def sequential_loader(self, frames: Sequence[Frame], ahead: int = 8) -> Callable[[Frame], np.ndarray]:
+    def sequential_loader(self, frames: Sequence[Frame], ahead: int = 8) -> "_ReadAhead":
         """A :meth:`load` for a caller that reads ``frames`` once each, in this order (keyframe
         selection): image files are decoded ``ahead`` frames in advance on threads (OpenCV
         releases the interpreter lock). Video frames, and any call out of that order, are
         read on the spot. Call ``.close()`` on the result when done."""
-        from collections import deque
-        from concurrent.futures import ThreadPoolExecutor
-
-        if self.kind == "video" or ahead <= 0:
-            loader = self.load
-            loader_close = lambda: None  # noqa: E731
-        else:
-            pool = ThreadPoolExecutor(max_workers=min(4, ahead), thread_name_prefix="colmap-vggtgs-read")
-            order = iter(list(frames))
-            pending: deque = deque()
-
-            def top_up() -> None:
-                while len(pending) < ahead:
-                    fr = next(order, None)
-                    if fr is None:
-                        return
-                    pending.append((fr.index, pool.submit(self.load, fr)))
-
-            def loader(frame: Frame) -> np.ndarray:
-                top_up()
-                if pending and pending[0][0] == frame.index:
-                    img = pending.popleft()[1].result()
-                    top_up()
-                    return img
-                return self.load(frame)
-
-            def loader_close() -> None:
-                pool.shutdown(wait=True, cancel_futures=True)
-                pending.clear()
-
-        class _Loader:
-            def __call__(self, frame: Frame) -> np.ndarray:
-                return loader(frame)
-
-            def close(self) -> None:
-                loader_close()
-
-        return _Loader()
+        return _ReadAhead(self, frames, 0 if self.kind == "video" else ahead)
 
     def load_many(self, frames: Sequence[Frame | int]) -> np.ndarray:
         """[S, H, W, 3] float32 stack of the given frames."""
         return np.stack([self.load(f) for f in frames]) if len(frames) else \
             np.zeros((0, self.size[1], self.size[0], 3), np.float32)
+
+
+class _ReadAhead:
+    """``FrameSource.load`` with the next ``ahead`` frames of ``frames`` decoded on threads."""
+
+    def __init__(self, source: FrameSource, frames: Sequence[Frame], ahead: int) -> None:
+        from collections import deque
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.source, self.ahead = source, int(ahead)
+        self._order = iter(list(frames))
+        self._pending: deque = deque()  # (frame index, Future of its image), in order
+        self._pool = ThreadPoolExecutor(max_workers=min(4, self.ahead),
+                                        thread_name_prefix="colmap-vggtgs-read") if self.ahead > 0 else None
+
+    def _top_up(self) -> None:
+        while self._pool is not None and len(self._pending) < self.ahead:
+            fr = next(self._order, None)
+            if fr is None:
+                return
+            self._pending.append((fr.index, self._pool.submit(self.source.load, fr)))
+
+    def __call__(self, frame: Frame) -> np.ndarray:
+        self._top_up()
+        if self._pending and self._pending[0][0] == frame.index:
+            img = self._pending.popleft()[1].result()
+            self._top_up()
+            return img
+        return self.source.load(frame)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+        self._pending.clear()
 
 
 def read_frames(input_path, settings: Optional[InputSettings] = None) -> FrameSource:
