@@ -33,13 +33,14 @@ from __future__ import annotations
 
 import logging
 import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
 
-from colmap_vggtgs.camera import Camera
+from colmap_vggtgs.camera import Camera, distort_normalized
 from colmap_vggtgs.config import ExportSettings
 from colmap_vggtgs.errors import ExportError
 from colmap_vggtgs.types import Frame, Gaussians
@@ -50,6 +51,19 @@ log = logging.getLogger(__name__)
 
 SH_C0 = 0.28209479177387814  # Y_0^0, converts the DC coefficient to RGB
 SUPPORTED_MODELS = ("OPENCV", "FULL_OPENCV")
+# Threads of the visibility test. Each frame's work is a few memory-bound passes over the
+# candidates, so past a handful of cores more threads only queue on memory bandwidth, and the
+# export runs the undistortion's C++ threads alongside.
+MAX_VISIBILITY_WORKERS = 8
+
+
+def _observer_workers(num_frames: int) -> int:
+    """Threads for the per-frame visibility test: the cores this process may use, capped."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, MAX_VISIBILITY_WORKERS, num_frames))
 
 
 @dataclass
@@ -137,28 +151,38 @@ def _undistorted_bounds(camera: Camera) -> tuple[float, float, float, float]:
 
 
 def project_frame(points_world: np.ndarray, cam_from_world: np.ndarray, camera: Camera,
-                  bounds: Optional[tuple[float, float, float, float]] = None
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  bounds: Optional[tuple[float, float, float, float]] = None,
+                  max_radius2: Optional[float] = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Project world points [P, 3] into one frame; only the points that land in the image.
 
     Returns ``idx`` [M] indices of the points in front of the camera, inside the distortion's
     monotonic field of view and inside the image, their ``uv`` [M, 2] pixels (OpenCV convention,
     distorted) and camera z-depth ``z`` [M]. ``bounds`` (from ``_undistorted_bounds``) pre-culls
     points clearly outside the image before the exact projection (the export projects every
-    candidate into every keyframe: on full fr1/rpy 300k points x 285 frames).
+    candidate into every keyframe: on full fr1/rpy 95k points x 253 frames); ``max_radius2`` is
+    ``camera.max_radius2()``, passed in to pay its polynomial roots once per camera.
+
+    The maths of :meth:`Camera.project`, element for element (the same bits), on columns: every
+    test is one mask over all points and the survivors are gathered once (gathering [M, 3] rows
+    twice, as a front test and then the bounds did, cost more than the projection itself).
     """
     T = np.asarray(cam_from_world, dtype=np.float64)
     # a contiguous R^T: NumPy's matmul with a transposed 3x3 view runs 4x slower on 300k points
     pc = points_world @ np.ascontiguousarray(T[:3, :3].T) + T[:3, 3]
-    front = pc[:, 2] > 1e-6
-    idx, pc = np.flatnonzero(front), pc[front]
+    z = pc[:, 2]
+    keep = z > 1e-6
+    with np.errstate(divide="ignore", invalid="ignore"):  # points behind the camera are masked
+        u, v = pc[:, 0] / z, pc[:, 1] / z
     if bounds is not None:
-        u, v = pc[:, 0] / pc[:, 2], pc[:, 1] / pc[:, 2]
-        keep = (u >= bounds[0]) & (u <= bounds[1]) & (v >= bounds[2]) & (v <= bounds[3])
-        idx, pc = idx[keep], pc[keep]
-    uv, ok = camera.project(pc)
-    ok &= (uv[:, 0] >= -0.5) & (uv[:, 0] < camera.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < camera.height - 0.5)
-    return idx[ok], uv[ok], pc[ok, 2]
+        keep &= (u >= bounds[0]) & (u <= bounds[1]) & (v >= bounds[2]) & (v <= bounds[3])
+    idx = np.flatnonzero(keep)
+    u, v, z = u[idx], v[idx], z[idx]
+    r2 = camera.max_radius2() if max_radius2 is None else max_radius2
+    ud, vd = distort_normalized(u, v, camera.k1, camera.k2, camera.k3, camera.p1, camera.p2)
+    px, py = camera.fx * ud + camera.cx, camera.fy * vd + camera.cy
+    ok = (u * u + v * v < r2) & (px >= -0.5) & (px < camera.width - 0.5) & (py >= -0.5) & (py < camera.height - 0.5)
+    sel = np.flatnonzero(ok)
+    return idx[sel], np.stack([px[sel], py[sel]], axis=-1), z[sel]
 
 
 def _visible_depth_map(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, tol: float) -> np.ndarray:
@@ -196,7 +220,7 @@ def _remove_outliers(points: np.ndarray, nb_neighbors: int, std_ratio: float) ->
         return np.arange(len(points))
     from scipy.spatial import cKDTree
 
-    dist, _ = cKDTree(points).query(points, k=nb_neighbors)
+    dist, _ = cKDTree(points).query(points, k=nb_neighbors, workers=-1)  # same result on every core
     avg = dist.mean(1)
     thr = avg.mean() + std_ratio * avg.std(ddof=1)
     return np.nonzero(avg < thr)[0]
@@ -245,19 +269,32 @@ def select_points(
     if len(cand) > budget:
         cand = np.sort(rng.choice(cand, budget, replace=False))
     pts = means[cand]
-    nviews = np.zeros(len(cand), dtype=np.int64)
-    per_obs: list[tuple[np.ndarray, np.ndarray]] = []
     bounds = [_undistorted_bounds(c) for c in cameras]
-    for j, f in enumerate(observers):
-        cam = cameras[camera_index[f]]
-        idx, uv, z = project_frame(pts, cam_from_world[f], cam, bounds[camera_index[f]])
+    radius2 = [c.max_radius2() for c in cameras]
+
+    def observe(j: int) -> tuple[np.ndarray, np.ndarray]:
+        f = observers[j]
+        ci = camera_index[f]
+        cam = cameras[ci]
+        idx, uv, z = project_frame(pts, cam_from_world[f], cam, bounds[ci], radius2[ci])
         if depths is not None:
             vis = _visible_depth_map(uv, z, depths[j], depth_tolerance)
         else:
             cell = max(2, int(round(min(cam.width, cam.height) / 60)))
             vis = _visible_zbuffer(uv, z, cam.width, cam.height, depth_tolerance, cell)
-        nviews[idx[vis]] += 1
-        per_obs.append((idx[vis], uv[vis]))
+        return idx[vis], uv[vis]
+
+    # Frames are independent and NumPy releases the interpreter lock inside each array
+    # operation, so threads share the frames (map keeps their order: same result as a loop).
+    workers = _observer_workers(len(observers))
+    if workers > 1:
+        with ThreadPoolExecutor(workers, thread_name_prefix="export-visibility") as pool:
+            per_obs = list(pool.map(observe, range(len(observers))))
+    else:
+        per_obs = [observe(j) for j in range(len(observers))]
+    nviews = np.zeros(len(cand), dtype=np.int64)
+    for idx, _ in per_obs:
+        nviews[idx] += 1  # a frame sees a point at most once
     keep = np.nonzero(nviews >= min_views)[0]
     counts["visibility"] = int(len(keep))
     keep = keep[_remove_outliers(pts[keep], outlier_neighbors, outlier_std_ratio)]
