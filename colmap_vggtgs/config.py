@@ -87,7 +87,7 @@ class FrontendSettings:
     # the COLMAP frontend); the results are those of the one-by-one order
     overlap: bool = True
     # windows whose COLMAP SfM runs at the same time with overlap (each single-threaded when
-    # deterministic); 0: one fewer than the CPU cores, at most 8
+    # deterministic); 0: the CPU cores less one and less the BA worker processes, at most 12
     colmap_workers: int = 0
 
     def validate(self) -> None:
@@ -148,9 +148,14 @@ class BASettings:
     max_nan_reverts: int = 20  # stop the BA (status "degenerate") after this many reverts
     render_backend: str = "auto"  # auto (gsplat on CUDA, torch elsewhere) | gsplat | torch | torch-ops
     render_tile_size: int = 0  # rasterizer tile edge (px); 0: the backend default (16 gsplat, 32 C++ CPU, 4 torch-ops)
+    # BA worker processes on this machine, sharing its GPU (a submap BA iteration is bound by
+    # the host's kernel launches, not by the GPU). 0: automatic (distributed.AUTO_GPU_PROCESSES
+    # on CUDA, in process on the CPU); 1: in process. Ignored with --workers / --ray-address.
+    processes: int = 0
 
     def validate(self) -> None:
         _check(self.iterations >= 0, "ba.iterations must be >= 0")
+        _check(self.processes >= 0, "ba.processes must be >= 0 (0: automatic, 1: in process)")
         _check(0.0 <= self.lambda_dssim <= 1.0, "ba.lambda_dssim must be in [0, 1]")
         _check(self.depth_huber >= 0, "ba.depth_huber must be >= 0 (0: plain square)")
         _check(self.init_stride >= 1, "ba.init_stride must be >= 1")

@@ -1,12 +1,19 @@
-"""Where submap bundle adjustment runs: in this process, or as Ray tasks on GPUs and machines.
+"""Where submap bundle adjustment runs: in this process, in worker processes of this machine,
+or as Ray tasks on GPUs and machines.
 
 Once a window's prior exists, its bundle adjustment is independent of every other window's
 (paper: submaps are optimised separately and aligned afterwards). The pipeline's driver keeps
 the frontend (it may hold a GPU model), the run folder and the pose graph; it hands each BA to
-an executor from :func:`make_executor`:
+an executor:
 
-- ``workers=1`` and no ``ray_address``: :class:`InProcessExecutor` runs the BA on the spot,
-  with its per-iteration progress bar. Ray is not imported.
+- ``workers=1``, no ``ray_address`` and one BA process (``ba.processes``; automatic: one on
+  the CPU): :class:`InProcessExecutor` runs the BA on the spot, with its per-iteration
+  progress bar. Ray is not imported.
+- ``workers=1``, no ``ray_address`` and several BA processes (automatic on CUDA:
+  ``AUTO_GPU_PROCESSES``): :class:`LocalProcessExecutor`, worker processes of this machine
+  sharing its GPU, started (and warmed up) by the pipeline before the keyframes are selected.
+  A submap BA iteration at the working size is bound by the host's kernel launches, so one
+  process leaves the GPU mostly idle.
 - ``workers>1`` or a ``ray_address``: :class:`RayExecutor` submits each BA as a Ray task
   (``num_gpus=1`` when the run's device is CUDA, one CPU otherwise), so the frontend of window
   i+1 runs on the driver while the BA of window i runs on a worker. A task whose worker dies
@@ -42,6 +49,8 @@ from .types import SubmapResult, WindowPrior
 
 log = logging.getLogger(__name__)
 
+# ba.processes = 0 on CUDA: worker processes sharing the GPU (fr1/rpy, H100: see the README)
+AUTO_GPU_PROCESSES = 3
 MAX_RETRIES = 3  # Ray retries of a BA task whose worker died (not of exceptions it raised)
 CACHE_SIZE = 4  # submaps whose Gaussians and depth the driver keeps in memory at once
 INSTALL_HINT = "pip install colmap-vggtgs[distributed]"
@@ -77,6 +86,7 @@ class BAOutcome:
     worker: str  # host:pid that ran the job
     seconds: float  # wall time of the job in the worker
     logs: list[tuple[int, str, str]] = field(default_factory=list)  # (level, logger, message)
+    gpu_peak_mib: float = 0.0  # a worker process's peak CUDA memory in the job (MiB)
 
 
 def job_seed(seed: int, index: int) -> int:
@@ -192,6 +202,120 @@ class InProcessExecutor:
 
     def close(self) -> None:
         pass
+
+
+# A worker process's state: set once by _init_worker.
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(device: str, threads: int, warm_up: Optional[tuple[BASettings, int, int]]) -> None:
+    """Initialiser of a :class:`LocalProcessExecutor` worker: threads, logging, GPU warm-up."""
+    import torch
+
+    torch.set_num_threads(max(1, int(threads)))
+    # log records travel back with each outcome (capture_logs); none goes to this stderr
+    logging.getLogger("colmap_vggtgs").addHandler(logging.NullHandler())
+    logging.getLogger("colmap_vggtgs").propagate = False
+    _WORKER["warm_up_s"] = 0.0
+    if warm_up is not None and device.startswith("cuda"):
+        from .mapping.ba import warm_up as run_warm_up
+
+        settings, width, height = warm_up
+        try:  # the CUDA context, gsplat's extension, the Triton kernels (from the on-disk cache)
+            _WORKER["warm_up_s"] = run_warm_up(device, settings, width, height)
+        except Exception as e:  # noqa: BLE001 - best effort: the first job then pays for it
+            _WORKER["warm_up_error"] = f"{type(e).__name__}: {e}"
+
+
+def _worker_ready() -> tuple[str, float]:
+    return f"{socket.gethostname()}:{os.getpid()}", float(_WORKER.get("warm_up_s", 0.0))
+
+
+def _process_job(fn: Callable[..., BAOutcome], job: BAJob) -> BAOutcome:
+    """One job in a worker process: its outcome carries the job's peak GPU memory, and the
+    worker hands its cached GPU memory back afterwards (the processes share one GPU)."""
+    import torch
+
+    cuda = job.device.startswith("cuda")
+    if cuda:
+        torch.cuda.reset_peak_memory_stats(torch.device(job.device))
+    out = fn(job)
+    if cuda:
+        out.gpu_peak_mib = torch.cuda.max_memory_allocated(torch.device(job.device)) / 2**20
+        torch.cuda.empty_cache()
+    return out
+
+
+class LocalProcessExecutor:
+    """BA jobs in ``processes`` worker processes of this machine (no Ray), all on the run's
+    device.
+
+    On a GPU one submap BA iteration is bound by the host: some 700 small kernel launches
+    (about 3 ms of GPU time in 17 ms on an H100 at 320x240), so several processes keep one GPU
+    busy where one cannot. The workers start at once (``spawn``: a CUDA parent cannot fork)
+    and warm up (CUDA context, compiled kernels) while the driver selects keyframes; each job
+    is seeded by its window as in process, so the results do not depend on which worker ran it
+    or in what order. A worker that dies (killed for memory, a crash) ends the run with an
+    error saying that the finished submaps are kept for ``--resume``.
+    """
+
+    in_process = False
+
+    def __init__(self, processes: int, device, warm_up: Optional[tuple[BASettings, int, int]] = None,
+                 threads: Optional[int] = None) -> None:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.slots = max(1, int(processes))
+        self.capacity = self.slots + 1
+        self.device = str(device)
+        self.threads = int(threads) if threads else max(1, (os.cpu_count() or 1) // (self.slots + 1))
+        self._pool = ProcessPoolExecutor(max_workers=self.slots, mp_context=multiprocessing.get_context("spawn"),
+                                         initializer=_init_worker, initargs=(self.device, self.threads, warm_up))
+        # with "spawn" the pool starts a process per submit while none is idle: all of them now
+        self._ready = [self._pool.submit(_worker_ready) for _ in range(self.slots)]
+        self._futures: dict[Any, int] = {}  # Future -> window index
+
+    def describe(self) -> str:
+        return (f"{self.slots} worker processes on this machine ({self.device}, {self.threads} torch "
+                "threads each)")
+
+    def submit(self, fn: Callable[..., BAOutcome], job: BAJob, progress=None) -> None:
+        job = dataclasses.replace(job, device=self.device, threads=self.threads, capture_logs=True)
+        self._futures[self._pool.submit(_process_job, fn, job)] = job.index
+
+    def pending(self) -> int:
+        return len(self._futures)
+
+    def next_done(self) -> BAOutcome:
+        """The next finished job (in completion order); a job that raised re-raises here."""
+        from concurrent.futures import FIRST_COMPLETED, wait
+        from concurrent.futures.process import BrokenProcessPool
+
+        done, _ = wait(list(self._futures), return_when=FIRST_COMPLETED)
+        fut = min(done, key=lambda f: self._futures[f])
+        wi = self._futures.pop(fut)
+        try:
+            return fut.result()
+        except BrokenProcessPool as e:
+            raise ColmapVggtgsError(
+                f"window {wi}: a bundle adjustment worker process died ({e}); finished submaps are saved "
+                "in OUT/submaps, rerun with --resume to continue (or --set ba.processes=1; a script that "
+                "calls reconstruct() needs its `if __name__ == \"__main__\":` guard)") from None
+
+    def drain(self) -> None:
+        """Wait for the jobs still in flight (they save their submaps), ignoring their errors."""
+        from concurrent.futures import wait
+
+        if self._futures:
+            log.info("waiting for %d bundle adjustment job(s) still running so that their submaps are saved",
+                     len(self._futures))
+            wait(list(self._futures))
+            self._futures.clear()
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        self._futures.clear()
 
 
 def import_ray():
@@ -323,13 +447,25 @@ class RayExecutor:
             self._owns = False
 
 
+def local_processes(setting: int, device) -> int:
+    """BA processes for ``ba.processes`` = ``setting`` on ``device`` (0: automatic)."""
+    if int(setting) > 0:
+        return int(setting)
+    return AUTO_GPU_PROCESSES if getattr(device, "type", str(device)).startswith("cuda") else 1
+
+
 def make_executor(workers: int = 1, ray_address: Optional[str] = None, device="cpu",
-                  max_retries: Optional[int] = None):
-    """In process for ``workers=1`` without ``ray_address``; Ray otherwise (``max_retries``:
-    Ray retries of a task whose worker died, default ``MAX_RETRIES``)."""
+                  max_retries: Optional[int] = None, processes: int = 1,
+                  warm_up: Optional[tuple[BASettings, int, int]] = None):
+    """Ray for ``workers > 1`` or a ``ray_address`` (``max_retries``: Ray retries of a task
+    whose worker died, default ``MAX_RETRIES``); otherwise ``processes`` local worker processes
+    (:class:`LocalProcessExecutor`, ``warm_up``: (settings, width, height) of their GPU
+    warm-up), or in process for one."""
     if int(workers) < 1:
         raise InputError(f"--workers must be at least 1, got {workers}")
     if int(workers) == 1 and not ray_address:
+        if int(processes) > 1:
+            return LocalProcessExecutor(int(processes), device, warm_up=warm_up)
         return InProcessExecutor()
     return RayExecutor(int(workers), ray_address, device, max_retries=max_retries)
 

@@ -141,6 +141,7 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         raise InputError(f"input {input_path} does not exist")
     timer = _Timer()
     t_start = time.perf_counter()
+    executor = None  # local BA worker processes (ba.processes), shut down when the run ends
     state = runfolder.prepare(out_dir, input_path, overwrite=overwrite, resume=resume)
     file_handler = _attach_run_log(out_dir)
     try:
@@ -163,9 +164,21 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
 
         with timer.stage("read_frames"):
             source = read_frames(input_path, settings.input)
-        # the GPU warms up while keyframes are selected (OpenCV, which leaves the interpreter
-        # lock free; started during the frame listing it slowed that down 5x on an H100 box)
-        warm = _start_warm_up(device, settings, source.size) if device.type == "cuda" else None
+        # local BA worker processes start (and warm up) now, while keyframes are selected
+        from . import distributed
+
+        local = workers == 1 and not ray_address
+        processes = distributed.local_processes(settings.ba.processes, device) if local else 1
+        if processes > 1:
+            executor = distributed.LocalProcessExecutor(processes, device, warm_up=(settings.ba, *source.size))
+        # With the BA in this process the GPU warms up here while keyframes are selected
+        # (started during the frame listing it slowed that down 5x on an H100 box). With BA
+        # workers this process needs the GPU only from the alignment on: its warm-up waits for
+        # the keyframes (it held them up 4 -> 11 s on an H200 box) and runs while priors are
+        # computed.
+        warm = None
+        if device.type == "cuda" and executor is None:
+            warm = _start_warm_up(device, settings, source.size)
         frames: list[Frame] = source.frames
         log.info("%d frames from %s at working resolution %dx%d", len(frames), input_path, *source.size)
 
@@ -199,6 +212,8 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         if warm is not None:
             with timer.stage("warm_up"):  # what is left of it after frames and keyframes
                 warm.join()
+        elif device.type == "cuda":
+            warm = _start_warm_up(device, settings, source.size)
         # 3. priors + submap BA (retrieval features and sequential GNA start alongside) ----------
         from .globalmap import AlignmentPrefetch
 
@@ -207,13 +222,16 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
             submaps, events, frontend_name = _run_submaps(frames, source, windows, settings, device, out_dir,
                                                           resume, progress, timer, workers=workers,
                                                           ray_address=ray_address, frontend=frontend,
-                                                          prefetch=prefetch)
+                                                          prefetch=prefetch, executor=executor)
             frontend_name = frontend_name or state.get("frontend", "")
             if not submaps:
                 raise OptimizationError("no window could be reconstructed (see run.log): "
                                         "the frontend failed on every window")
 
             # 4. alignment, loops, pose graph -------------------------------------------------
+            if warm is not None and warm.is_alive():
+                with timer.stage("warm_up"):
+                    warm.join()
             runfolder.update_state(out_dir, stage="alignment")
             with timer.stage("alignment"):
                 world_from_submap, align_report = _align_submaps(submaps, source, settings, device,
@@ -241,6 +259,8 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
 
         return RunResult(out_dir, summary, format_summary_table(summary))
     finally:
+        if executor is not None:
+            executor.close()
         logging.getLogger("colmap_vggtgs").removeHandler(file_handler)
         file_handler.close()
 
@@ -287,10 +307,11 @@ def _start_warm_up(device, settings: Settings, size: tuple[int, int]):
 
 def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: Path, resume: bool,
                  progress: bool, timer: _Timer, workers: int = 1, ray_address=None, frontend=None,
-                 prefetch=None):
-    """Priors on the driver, bundle adjustment through an executor (in process, or Ray tasks
-    with ``workers > 1`` / ``ray_address``: the frontend of window i+1 runs while the BA of
-    window i does). Finished submaps come back as ``distributed.StoredSubmap``s: their
+                 prefetch=None, executor=None):
+    """Priors on the driver, bundle adjustment through an executor (in process; local worker
+    processes, ``executor``, a ``distributed.LocalProcessExecutor`` started by the caller; or
+    Ray tasks with ``workers > 1`` / ``ray_address``: the frontend of window i+1 runs while the
+    BA of window i does). Finished submaps come back as ``distributed.StoredSubmap``s: their
     Gaussians and depth stay in ``OUT/submaps/NNN`` until a later stage reads them.
     ``prefetch`` (an ``AlignmentPrefetch``) is told every window's images and outcome."""
     from . import distributed
@@ -302,7 +323,9 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
     events: list[dict] = []
     sub_root = out_dir / "submaps"
     sub_root.mkdir(exist_ok=True)
-    executor = distributed.make_executor(workers, ray_address, device)
+    if executor is None:
+        executor = distributed.make_executor(workers, ray_address, device)
+    worker_peaks: dict[str, float] = {}
     if not executor.in_process:
         log.info("bundle adjustment on %s", executor.describe())
     overall = _progress(progress and not executor.in_process, len(windows), "BA tasks")
@@ -314,6 +337,9 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
         if not executor.in_process:
             log.info("window %d: bundle adjustment finished on %s in %.1f s", wi, out.worker, out.seconds)
             timer.timings["ba_task_total"] = timer.timings.get("ba_task_total", 0.0) + out.seconds
+            if out.gpu_peak_mib:  # each worker process's peak, summed: what they can hold at once
+                worker_peaks[out.worker] = max(worker_peaks.get(out.worker, 0.0), out.gpu_peak_mib)
+                timer.gpu_peak_mib["ba_workers"] = sum(worker_peaks.values())
             overall.update(1)
         if out.kind == "ba_failure":
             log.warning("window %d: bundle adjustment failed (%s); skipped", wi, out.message)
@@ -376,6 +402,8 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
             log.info("frontend: %s", frontend.name)
             runfolder.update_state(out_dir, frontend=frontend.name)
         if todo and settings.frontend.overlap and callable(getattr(frontend, "submit", None)):
+            if not executor.in_process and hasattr(frontend, "reserved_cores"):
+                frontend.reserved_cores = executor.slots  # BA workers, one busy core each
             workers = max(1, int(getattr(frontend, "workers", 1)))
             ahead = workers + 1
             log.info("frontend: up to %d window(s) at a time, ahead of the bundle adjustment", workers)

@@ -71,6 +71,40 @@ def device_name(device: str) -> str:
     return f"{cpu} ({os.cpu_count()} cores, torch threads {torch.get_num_threads()})"
 
 
+class DeviceMemorySampler:
+    """Peak GPU memory in use on the whole device while it runs (``cudaMemGetInfo`` every
+    50 ms): every process (the BA workers too) and their CUDA contexts included."""
+
+    def __init__(self, enabled: bool, period: float = 0.05) -> None:
+        import threading
+
+        self.enabled, self.period = enabled, period
+        self.before_mib = self.peak_mib = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="gpu-memory-sampler", daemon=True)
+
+    def _used(self) -> float:
+        import torch
+
+        free, total = torch.cuda.mem_get_info()
+        return (total - free) / 2**20
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period):
+            self.peak_mib = max(self.peak_mib, self._used())
+
+    def __enter__(self):
+        if self.enabled:
+            self.before_mib = self.peak_mib = self._used()
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        if self.enabled:
+            self._stop.set()
+            self._thread.join()
+
+
 def prepare_input(data: Path, frames: int | None, work: Path) -> tuple[Path, Path | None]:
     """(image folder, groundtruth.txt or None). With ``frames``, a folder of links to the first N."""
     rgb = data / "rgb" if (data / "rgb").is_dir() else data
@@ -174,8 +208,10 @@ def main(argv: list[str] | None = None) -> int:
     frontend = build_frontend(args.frontend, settings, args.device)
     t_model = time.perf_counter() - t0
     t0 = time.perf_counter()
-    result = reconstruct(images, out, settings, overwrite=True, progress=sys.stderr.isatty(),
-                         user_keys=user_keys, frontend=frontend)
+    cuda = args.device.startswith("cuda") or (args.device == "auto" and torch.cuda.is_available())
+    with DeviceMemorySampler(cuda) as device_mem:
+        result = reconstruct(images, out, settings, overwrite=True, progress=sys.stderr.isatty(),
+                             user_keys=user_keys, frontend=frontend)
     wall = time.perf_counter() - t0
     state = json.loads((out / "run.json").read_text())
     timings = dict(state.get("timings") or result.summary.get("timings") or {})
@@ -206,8 +242,16 @@ def main(argv: list[str] | None = None) -> int:
     other = wall - sum(timings.values())
     pk_export = f"{peaks['export']:.0f}" if "export" in peaks else "-"
     lines.append(f"{'export+other':<16}{other:>10.2f}{100 * other / wall:>8.1f}%{pk_export:>15}")
-    peak_all = max(peaks.values()) if peaks else None
+    # the driver's peak, plus what the BA worker processes held (upper bound: summed)
+    driver = [v for k, v in peaks.items() if k != "ba_workers"]
+    peak_all = (max(driver) if driver else 0.0) + peaks.get("ba_workers", 0.0) if peaks else None
     lines.append(f"{'total':<16}{wall:>10.2f}{100.0:>8.1f}%{(f'{peak_all:.0f}' if peak_all else '-'):>15}")
+    if "ba_workers" in peaks:
+        lines.append(f"(BA worker processes: {peaks['ba_workers']:.0f} MiB allocated at most, summed over the "
+                     "processes; the driver's per-stage peaks above exclude them)")
+    if cuda:
+        lines.append(f"GPU memory in use on the device, all processes and CUDA contexts included: peak "
+                     f"{device_mem.peak_mib:.0f} MiB ({device_mem.before_mib:.0f} MiB before the run)")
     for k, v in busy.items():
         what = {"frontend_task_total": "frontend threads", "ba_task_total": "BA workers",
                 "alignment_prefetch_task_total": "alignment thread"}.get(k, k)
@@ -232,7 +276,8 @@ def main(argv: list[str] | None = None) -> int:
         table = "\n".join(lines)
         (out / "benchmark.json").write_text(json.dumps({
             "device": dev_name, "frames": n_frames, "wall_s": wall, "timings": timings, "overlapped": busy,
-            "gpu_peak_mib": peaks,
+            "gpu_peak_mib": peaks, "device_used_peak_mib": device_mem.peak_mib if cuda else None,
+            "device_used_before_mib": device_mem.before_mib if cuda else None,
             "full_fps": n_frames / wall, "backend_fps": n_frames / max(wall - frontend_s, 1e-9),
             "frontend": args.frontend, "metrics": metrics,
             "colmap": None if colmap is None else {k: v for k, v in colmap.items() if k != "table"},

@@ -1,6 +1,7 @@
-"""Submap bundle adjustment on Ray: the same model as in process, worker deaths retried,
-finished submaps kept through a failure and a resume, a clear error without Ray, and the
-on-disk submap handles the driver keeps instead of full maps."""
+"""Submap bundle adjustment in local worker processes and on Ray: the same model as in
+process, worker deaths retried (Ray) or reported (local), finished submaps kept through a
+failure and a resume, a clear error without Ray, and the on-disk submap handles the driver
+keeps instead of full maps."""
 
 from __future__ import annotations
 
@@ -37,13 +38,13 @@ def sequence(tmp_path_factory):
     return seq, seq.write(tmp_path_factory.mktemp("seq") / "images")
 
 
-def _reconstruct(sequence, out, **kw):
+def _reconstruct(sequence, out, settings=None, **kw):
     from colmap_vggtgs.frontend.synthetic import GroundTruthFrontend
     from colmap_vggtgs.pipeline import reconstruct
 
     seq, images = sequence
-    return reconstruct(images, out, _settings(), progress=False, frontend=GroundTruthFrontend(seq, runner.PERTURB),
-                       **kw)
+    return reconstruct(images, out, settings or _settings(), progress=False,
+                       frontend=GroundTruthFrontend(seq, runner.PERTURB), **kw)
 
 
 @pytest.fixture(scope="module")
@@ -123,11 +124,55 @@ def _marking_task(marker_dir: Path, crash_window: int = -1, crashes: int = 0):
     return task
 
 
+def _dying_job(job, progress=None):
+    """A BA job whose process dies on window 2 (module level: a local worker imports it)."""
+    import os
+
+    from colmap_vggtgs.distributed import run_ba_job  # the real one (the driver's is patched)
+
+    if job.index == 2:
+        os._exit(1)
+    return run_ba_job(job, progress=progress)
+
+
 def _calls(marker_dir: Path, kind: str = "ran") -> list[int]:
     return sorted(int(p.name.split("-")[1]) for p in marker_dir.glob(f"{kind}-*"))
 
 
 # ---------------------------------------------------------------------------------------------
+def test_local_worker_processes_give_the_same_model_as_in_process(sequence, reference, tmp_path):
+    out = tmp_path / "out"
+    _reconstruct(sequence, out, _settings().merged({"ba": {"processes": 2}}))
+    assert (out / "COMPLETE").exists()
+    _assert_same_model(reference, out)
+    log = (out / "run.log").read_text()
+    assert "bundle adjustment on 2 worker processes on this machine" in log
+    workers = {ln.rsplit(" on ", 1)[1].split()[0] for ln in log.splitlines() if "bundle adjustment finished on" in ln}
+    assert len(workers) == 2, f"both processes should have run jobs: {workers}"
+    assert "colmap_vggtgs.mapping.ba: submap 1" in log, "the workers' log lines belong in run.log"
+
+
+def test_a_dead_local_worker_stops_the_run_with_finished_submaps_kept(sequence, reference, tmp_path,
+                                                                      monkeypatch):
+    """A worker process killed mid-job (as the out-of-memory killer would) ends the run with one
+    clear error; the submaps that finished stay on disk and --resume completes the same model."""
+    from colmap_vggtgs import distributed
+    from colmap_vggtgs.errors import ColmapVggtgsError
+
+    out = tmp_path / "out"
+    settings = _settings().merged({"ba": {"processes": 2}})
+    monkeypatch.setattr(distributed, "run_ba_job", _dying_job)  # pickled by reference: the workers see it
+    with pytest.raises(ColmapVggtgsError, match="worker process died.*--resume"):
+        _reconstruct(sequence, out, settings)
+    assert not (out / "COMPLETE").exists()
+    saved = {f.name for f in (out / "submaps").iterdir() if not f.name.startswith(".")}
+    assert "002" not in saved
+    monkeypatch.undo()
+    _reconstruct(sequence, out, settings, resume=True)
+    assert (out / "COMPLETE").exists()
+    _assert_same_model(reference, out)
+
+
 @needs_ray
 def test_two_ray_workers_give_the_same_model_as_one(sequence, reference, ray_cluster, tmp_path):
     out = tmp_path / "out"

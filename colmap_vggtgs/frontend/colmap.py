@@ -79,7 +79,9 @@ REFIX_MAX_ERROR_PX = 4.0  # points reprojecting worse after it are removed
 # 320x240, 4 and 6 of 25 frames registered) gave submaps whose camera paths were 13x and 23x
 # too long for their depth, and the chain of submaps inherited that.
 MAX_FOCAL_DEPARTURE = 2.0
-MAX_AUTO_WORKERS = 8  # frontend.colmap_workers = 0: one fewer than the cores, at most this
+# frontend.colmap_workers = 0: the cores less one (this process) and ``reserved_cores`` (BA
+# worker processes), at most this many
+MAX_AUTO_WORKERS = 12
 
 
 class _FocalBoard:
@@ -206,6 +208,7 @@ class ColmapFrontend:
         self._pool: Optional[ThreadPoolExecutor] = None
         self._busy_lock = threading.Lock()
         self.busy_seconds = 0.0  # summed wall time of every window's prior (all threads)
+        self.reserved_cores = 0  # cores kept busy elsewhere (BA worker processes); see workers
 
     @property
     def focal_prior(self) -> Optional[float]:
@@ -224,7 +227,7 @@ class ColmapFrontend:
             return n
         if not self.deterministic:  # each window already uses every core
             return 1
-        return max(1, min(MAX_AUTO_WORKERS, (os.cpu_count() or 2) - 1))
+        return max(1, min(MAX_AUTO_WORKERS, (os.cpu_count() or 2) - 1 - int(self.reserved_cores)))
 
     # ------------------------------------------------------------------
     def infer(self, frames: list[Frame], images: np.ndarray) -> WindowPrior:
