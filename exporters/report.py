@@ -288,10 +288,53 @@ font-size:14px;vertical-align:top}th{background:#f3f3f3}img{max-width:100%;borde
 h2{margin-top:1.6em;border-bottom:1px solid #ddd}code{background:#f6f6f6}"""
 
 
-def render_report_html(summary: dict, out_dir: str | os.PathLike = ".") -> str:
-    """The report as one HTML string (figures embedded)."""
+def report_figures(summary: dict, out_dir: str | os.PathLike = ".") -> dict[str, str]:
+    """The report's figures as HTML fragments, {title: fragment}, in report order.
+
+    They read only ``trajectory`` (or ``OUT/trajectory.tum``), ``submap_calibrations``,
+    ``calibration``, ``loss_curves`` and ``timings``, so they can be drawn before the rest of
+    the summary is known (the export draws them while COLMAP undistorts the images) and handed
+    to :func:`render_report_html`.
+    """
     out_dir = Path(out_dir)
     e = html.escape
+    figs: dict[str, str] = {}
+
+    def fig(title: str, fn, *args):
+        try:
+            figs[title] = f"<h2>{e(title)}</h2><img alt='{e(title)}' src='data:image/png;base64,{fn(*args)}'>"
+        except Exception as ex:  # a broken figure must not lose the rest of the report
+            log.warning("report: %s figure failed: %s", title, ex)
+            figs[title] = f"<h2>{e(title)}</h2><p>figure unavailable: {e(str(ex))}</p>"
+
+    tr = _trajectory(summary, out_dir)
+    if tr is not None and len(tr[0]):
+        fig("Trajectory", plot_trajectory, *tr)
+    subs = _calibrated_submaps(summary)
+    if subs:
+        cal = summary.get("calibration")
+        ref = subs[0].get("refined") or subs[0].get("prior")
+        same_size = cal and ref and (cal.get("width"), cal.get("height")) == (ref.get("width"), ref.get("height"))
+        fig("Calibration per submap", plot_submap_calibration, subs, cal if same_size else None)
+    curves = {k: v for k, v in (summary.get("loss_curves") or {}).items() if v}
+    if curves:
+        fig("Loss curves", plot_loss_curves, curves)
+    if summary.get("timings"):
+        fig("Timings", plot_timings, summary["timings"])
+    return figs
+
+
+def _calibrated_submaps(summary: dict) -> list[dict]:
+    return [s for s in summary.get("submap_calibrations") or [] if s.get("prior") or s.get("refined")]
+
+
+def render_report_html(summary: dict, out_dir: str | os.PathLike = ".", figures: Optional[dict] = None) -> str:
+    """The report as one HTML string (figures embedded; ``figures`` from :func:`report_figures`
+    if already drawn)."""
+    out_dir = Path(out_dir)
+    e = html.escape
+    if figures is None:
+        figures = report_figures(summary, out_dir)
     parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>colmap-vggtgs report</title>"
              f"<style>{_CSS}</style></head><body><h1>colmap-vggtgs report</h1>"]
     head = [(k, summary[k]) for k in ("input", "output", "device", "frontend", "preset") if summary.get(k)]
@@ -300,33 +343,21 @@ def render_report_html(summary: dict, out_dir: str | os.PathLike = ".") -> str:
     parts.append("<h2>Summary</h2><table>" + "".join(
         f"<tr><th>{e(k)}</th><td>{e(v)}</td></tr>" for k, v in _rows(summary)) + "</table>")
 
-    def fig(title: str, fn, *args):
-        try:
-            parts.append(f"<h2>{e(title)}</h2><img alt='{e(title)}' src='data:image/png;base64,{fn(*args)}'>")
-        except Exception as ex:  # a broken figure must not lose the rest of the report
-            log.warning("report: %s figure failed: %s", title, ex)
-            parts.append(f"<h2>{e(title)}</h2><p>figure unavailable: {e(str(ex))}</p>")
-
-    tr = _trajectory(summary, out_dir)
-    if tr is not None and len(tr[0]):
-        fig("Trajectory", plot_trajectory, *tr)
-    subs = [s for s in summary.get("submap_calibrations") or [] if s.get("prior") or s.get("refined")]
+    if "Trajectory" in figures:
+        parts.append(figures["Trajectory"])
+    subs = _calibrated_submaps(summary)
+    if "Calibration per submap" in figures:
+        parts.append(figures["Calibration per submap"])
     if subs:
-        cal = summary.get("calibration")
-        ref = subs[0].get("refined") or subs[0].get("prior")
-        same_size = cal and ref and (cal.get("width"), cal.get("height")) == (ref.get("width"), ref.get("height"))
-        fig("Calibration per submap", plot_submap_calibration, subs, cal if same_size else None)
         rows = "".join(
             f"<tr><td>{s.get('index')}</td><td>{e(str(s.get('status', 'ok')))}</td>"
             + "".join(f"<td>{s['refined'][n]:.4g}</td>" if s.get("refined") else "<td>-</td>" for n in CALIB_PLOT_NAMES)
             + "</tr>" for s in subs)
         parts.append("<table><tr><th>submap</th><th>status</th>" + "".join(f"<th>{n}</th>" for n in CALIB_PLOT_NAMES)
                      + f"</tr>{rows}</table>")
-    curves = {k: v for k, v in (summary.get("loss_curves") or {}).items() if v}
-    if curves:
-        fig("Loss curves", plot_loss_curves, curves)
-    if summary.get("timings"):
-        fig("Timings", plot_timings, summary["timings"])
+    for title in ("Loss curves", "Timings"):
+        if title in figures:
+            parts.append(figures[title])
     loops = summary.get("loops") or {}
     if loops.get("candidates"):
         parts.append("<h2>Loop candidates</h2><table><tr><th>query</th><th>match</th><th>accepted</th>"
@@ -350,7 +381,8 @@ def render_report_html(summary: dict, out_dir: str | os.PathLike = ".") -> str:
     return "\n".join(parts)
 
 
-def write_report(out_dir: str | os.PathLike, summary: dict) -> Path:
-    """Write ``OUT/report.html`` atomically (schema of ``summary`` in the module docstring)."""
+def write_report(out_dir: str | os.PathLike, summary: dict, figures: Optional[dict] = None) -> Path:
+    """Write ``OUT/report.html`` atomically (schema of ``summary`` in the module docstring;
+    ``figures`` from :func:`report_figures` if already drawn)."""
     out_dir = Path(out_dir)
-    return atomic_write_text(out_dir / "report.html", render_report_html(summary, out_dir))
+    return atomic_write_text(out_dir / "report.html", render_report_html(summary, out_dir, figures))
