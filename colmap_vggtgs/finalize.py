@@ -43,12 +43,19 @@ def export_run(*, out_dir: Path, input_path: Path, frames: list[Frame], load_ima
                keyframe_indices: list[int], settings: Settings, events: list[dict], align_report: dict,
                timings: dict, elapsed: float, device: str, original_size: tuple[int, int],
                frontend: str = "") -> dict[str, Any]:
-    """Write the model, PLY, undistorted set, images, trajectories, calibration and report."""
+    """Write the model, PLY, undistorted set, images, trajectories, calibration and report.
+
+    The undistorted images depend on the cameras alone, so COLMAP warps them on a background
+    thread (its own C++ threads, the interpreter lock released) from the moment ``OUT/images``
+    exists, while this thread chooses the points3D, writes the model, the PLY and the
+    calibration and draws the report's figures; the undistorted model follows ``OUT/sparse/0``.
+    The files are those of writing everything one after the other.
+    """
     from .exporters.calibration import write_calibration
-    from .exporters.colmap_model import write_colmap_model
+    from .exporters.colmap_model import colmap_frames_model, write_colmap_model
     from .exporters.images import link_images
     from .exporters.ply import write_gaussians_ply
-    from .exporters.report import make_summary, write_report
+    from .exporters.report import make_summary, report_figures, write_report
     from .exporters.trajectory import write_trajectories
     from . import runfolder
 
@@ -57,18 +64,12 @@ def export_run(*, out_dir: Path, input_path: Path, frames: list[Frame], load_ima
     model = ex.camera_model
     camera, refit_rms = export_camera(submaps, model)
 
-    # Merged map in the world frame (submaps are not merged, only transformed).
-    parts = [s.gaussians.transformed(G.s, G.R, G.t) for s, G in zip(submaps, world_from_submap)]
-    gaussians_world = Gaussians.concatenate(parts) if parts else None
-
-    # Keyframe observers with their rendered depth in world units (the submap that posed them).
+    # Keyframes observe the points3D (each with the depth rendered by the submap that posed it).
     owner: dict[int, tuple[int, int]] = {}
     for k, s in enumerate(submaps):
         for local, fi in enumerate(s.frame_indices):
             owner.setdefault(int(fi), (k, local))
     kf = [i for i in keyframe_indices if i in owner]
-    depths = np.stack([submaps[owner[i][0]].depth[owner[i][1]] * world_from_submap[owner[i][0]].s for i in kf])
-
     write_trajectories(out_dir, frames, cam_from_world, kf)
     link_images(out_dir, frames, copy=ex.copy_images, load_image=load_image)
     if ex.per_submap_cameras:
@@ -80,31 +81,58 @@ def export_run(*, out_dir: Path, input_path: Path, frames: list[Frame], load_ima
         assignment = frame_submap_assignment(frames, submaps)
     else:
         cam_arg, assignment = camera, None
-    info = write_colmap_model(out_dir, frames, cam_from_world, cam_arg, gaussians_world,
-                              image_size=original_size, settings=ex, camera_assignment=assignment,
-                              keyframe_indices=kf, keyframe_depths=depths, seed=settings.seed)
-    if gaussians_world is not None:
-        write_gaussians_ply(out_dir / "gaussians.ply", gaussians_world)
-    write_calibration(out_dir, camera, model, image_size=original_size, submaps=submaps)
-    if ex.undistorted:
-        from .exporters.undistort import write_undistorted
-
-        try:
-            write_undistorted(out_dir)
-        except Exception as e:  # the distorted model is the product; this is a convenience copy
-            log.warning("could not write OUT/undistorted (%s)", e)
-            events.append({"kind": "undistorted_failed", "message": str(e)})
+    undistort = None
+    if ex.undistorted:  # first, as it takes longest (on 2 cores it is the critical path)
+        # raises what write_colmap_model would (bad poses or cameras) before anything starts
+        frames_model = colmap_frames_model(frames, cam_from_world, cam_arg, original_size, ex,
+                                           camera_assignment=assignment)
+        undistort = _start_undistorted(out_dir, frames_model, events)
 
     loops = align_report.get("loops", [])
     cands = [{"query": r.get("query_submap"), "match": r.get("matched_submap"), "accepted": r.get("accepted"),
               "loss": r.get("loss"), "log_scale": r.get("delta_s"), "reason": r.get("reason")} for r in loops]
-    summary = make_summary(
+    summary_args = dict(
         frames=len(frames), keyframes=len(keyframe_indices), submaps=submaps,
         loops_accepted=align_report.get("loops_accepted", 0), loops_rejected=align_report.get("loops_rejected", 0),
         loop_candidates=cands, camera=camera.scaled(*original_size), camera_model=model,
-        timings={**timings, "total": elapsed}, cam_from_world=cam_from_world, keyframe_indices=kf,
-        model_info=info, input=str(input_path), output=str(out_dir), device=device, frontend=frontend,
-        preset=settings.preset, elapsed=elapsed,
+        timings={**timings, "total": elapsed}, cam_from_world=cam_from_world, keyframe_indices=kf)
+    try:
+        # The merged map in the world frame and the keyframes' depth in world units, in one pass
+        # over the submaps: a StoredSubmap reads both from its folder through a cache of a few
+        # submaps, so two passes read every submap twice.
+        parts, depth_of = [], {}
+        for k, (s, G) in enumerate(zip(submaps, world_from_submap)):
+            parts.append(s.gaussians.transformed(G.s, G.R, G.t))
+            depth = s.depth
+            for i in kf:
+                if owner[i][0] == k:
+                    depth_of[i] = depth[owner[i][1]] * G.s
+        gaussians_world = Gaussians.concatenate(parts) if parts else None
+        depths = np.stack([depth_of[i] for i in kf])
+
+        info = write_colmap_model(out_dir, frames, cam_from_world, cam_arg, gaussians_world,
+                                  image_size=original_size, settings=ex, camera_assignment=assignment,
+                                  keyframe_indices=kf, keyframe_depths=depths, seed=settings.seed)
+        if undistort is not None:
+            undistort.model_written(info.path, num_points3D=info.num_points3D)
+        if gaussians_world is not None:
+            write_gaussians_ply(out_dir / "gaussians.ply", gaussians_world)
+        write_calibration(out_dir, camera, model, image_size=original_size, submaps=submaps)
+        # the figures need none of what is still being written (matplotlib holds the lock, COLMAP doesn't)
+        figures = report_figures(make_summary(**summary_args), out_dir)
+        if undistort is not None:
+            try:
+                undistort.result()
+            except Exception as e:  # the distorted model is the product; this is a convenience copy
+                log.warning("could not write OUT/undistorted (%s)", e)
+                events.append({"kind": "undistorted_failed", "message": str(e)})
+    finally:
+        if undistort is not None:
+            undistort.close()  # cancels it if something above failed, and leaves no temporary
+
+    summary = make_summary(
+        **summary_args, model_info=info, input=str(input_path), output=str(out_dir), device=device,
+        frontend=frontend, preset=settings.preset, elapsed=elapsed,
         warnings=[f"{e.get('kind')}: {e.get('message', '')}" for e in events],
     )
     summary["degenerate"] = summary.get("degenerate", []) + [
@@ -114,7 +142,19 @@ def export_run(*, out_dir: Path, input_path: Path, frames: list[Frame], load_ima
                             "breaks": align_report.get("breaks", []),
                             "pose_graph": align_report.get("pose_graph", {})}
     summary["export"] = {"camera_refit_rms_px": refit_rms, "image_size": list(original_size)}
-    write_report(out_dir, summary)
+    write_report(out_dir, summary, figures)
     runfolder.write_json_atomic(out_dir / "summary.json", summary)
     runfolder.update_state(out_dir, timings={**timings, "total": elapsed}, frontend=frontend)
     return summary
+
+
+def _start_undistorted(out_dir: Path, frames_model, events: list[dict]):
+    """An UndistortedWriter started on ``frames_model``, or None (with a warning) if it cannot start."""
+    from .exporters.undistort import UndistortedWriter
+
+    try:
+        return UndistortedWriter(out_dir, frames_model)
+    except Exception as e:  # the distorted model is the product; this is a convenience copy
+        log.warning("could not write OUT/undistorted (%s)", e)
+        events.append({"kind": "undistorted_failed", "message": str(e)})
+        return None

@@ -16,8 +16,9 @@ Rebuilds what the pipeline hands to ``export_run`` from the run folder RUN:
 
 Then runs ``export_run`` into OUT (never into RUN) ``--repeat`` times and prints the wall time
 of each writer (the writers are wrapped where ``export_run`` looks them up; writers that run
-concurrently overlap, so their sum can exceed the total) and of the visibility step inside
-the COLMAP writer.
+concurrently overlap, so their sum can exceed the total), of the visibility step inside the
+COLMAP writer and, where the undistortion runs in the background (``UndistortedWriter``), of
+its two passes.
 
 Usage::
 
@@ -119,6 +120,7 @@ WRITERS = [
     ("colmap_vggtgs.exporters.ply", "write_gaussians_ply"),
     ("colmap_vggtgs.exporters.calibration", "write_calibration"),
     ("colmap_vggtgs.exporters.undistort", "write_undistorted"),
+    ("colmap_vggtgs.exporters.report", "report_figures"),
     ("colmap_vggtgs.exporters.report", "write_report"),
 ]
 
@@ -131,7 +133,9 @@ def timed_writers(times: dict):
     saved, lock = [], threading.Lock()
     for mod_name, fn_name in WRITERS:
         mod = importlib.import_module(mod_name)
-        fn = getattr(mod, fn_name)
+        fn = getattr(mod, fn_name, None)
+        if fn is None:  # an older export
+            continue
 
         def wrapper(*a, __fn=fn, __name=fn_name, **k):
             t0 = time.perf_counter()
@@ -143,6 +147,19 @@ def timed_writers(times: dict):
 
         saved.append((mod, fn_name, fn))
         setattr(mod, fn_name, wrapper)
+    und = importlib.import_module("colmap_vggtgs.exporters.undistort")
+    writer = getattr(und, "UndistortedWriter", None)
+    if writer is not None:  # the background undistortion: the wall time of its two passes
+        class Timed(writer):
+            def result(self, timeout=None):
+                try:
+                    return super().result(timeout)
+                finally:
+                    for k, v in self.seconds.items():
+                        times[f"undistorted ({k})"] = v
+
+        saved.append((und, "UndistortedWriter", writer))
+        und.UndistortedWriter = Timed
     try:
         yield
     finally:
@@ -184,14 +201,14 @@ def main(argv=None) -> int:
             times["export_run"] = time.perf_counter() - t0
         runs.append(times)
         print(f"run {r + 1}: export_run {times['export_run']:.2f} s")
-    names = [n for _, n in WRITERS] + ["export_run"]
+    names = [n for _, n in WRITERS] + ["undistorted (images)", "undistorted (model)", "export_run"]
     print(f"\nexport_run on {args.run} ({torch.get_num_threads()} torch threads), seconds "
           f"(median of {len(runs)}; select_points is inside write_colmap_model)")
-    print(f"{'writer':<22}{'median':>9}{'min':>9}{'max':>9}")
+    print(f"{'writer':<24}{'median':>9}{'min':>9}{'max':>9}")
     for n in names:
         v = [t[n] for t in runs if n in t]
         if v:
-            print(f"{n:<22}{statistics.median(v):9.2f}{min(v):9.2f}{max(v):9.2f}")
+            print(f"{n:<24}{statistics.median(v):9.2f}{min(v):9.2f}{max(v):9.2f}")
     if args.json:
         args.json.write_text(json.dumps(runs, indent=1))
     return 0

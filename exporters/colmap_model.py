@@ -314,6 +314,71 @@ def select_points(
     return xyz, sh_dc_to_rgb8(dc[cand[keep]]), obs, counts
 
 
+def _check_frames(frames: Sequence[Frame], cam_from_world: np.ndarray, camera: Camera | Sequence[Camera],
+                  camera_assignment: Optional[Sequence[int]]) -> tuple[np.ndarray, list[Camera], np.ndarray]:
+    """Validate the frames, poses and cameras of an export: ``cam_from_world`` [N, 4, 4] float64,
+    the working cameras and each frame's camera index [N]. Raises ExportError."""
+    n = len(frames)
+    T = np.asarray(cam_from_world, dtype=np.float64)
+    if T.shape != (n, 4, 4):
+        raise ExportError(f"cam_from_world must be [{n}, 4, 4] (one per frame), got {T.shape}")
+    if not np.isfinite(T).all():
+        bad = [frames[i].name for i in np.nonzero(~np.isfinite(T).all((1, 2)))[0][:5]]
+        raise ExportError(f"non-finite poses for frames {bad}")
+    if n == 0:
+        raise ExportError("no frames to export")
+    if len({f.name for f in frames}) != n:
+        raise ExportError("frame names must be unique (they become COLMAP image names)")
+
+    if isinstance(camera, Camera):
+        working = [camera]
+        cam_idx = np.zeros(n, dtype=np.int64)
+    else:
+        working = list(camera)
+        if camera_assignment is None:
+            if len(working) != 1:
+                raise ExportError("several cameras need camera_assignment (camera index per frame)")
+            camera_assignment = [0] * n
+        cam_idx = np.asarray(camera_assignment, dtype=np.int64)
+        if cam_idx.shape != (n,) or cam_idx.min() < 0 or cam_idx.max() >= len(working):
+            raise ExportError(f"camera_assignment must be [{n}] indices < {len(working)}")
+    return T, working, cam_idx
+
+
+def _frames_reconstruction(frames: Sequence[Frame], T: np.ndarray, exported: Sequence[Camera], cam_idx: np.ndarray,
+                           model: str, keypoints: Optional[dict] = None):
+    """A pycolmap.Reconstruction with the exported cameras and every frame registered (ids as in
+    the module docstring); ``keypoints`` {frame position: [M, 2] COLMAP pixels}, none if absent."""
+    import pycolmap
+
+    keypoints = keypoints or {}
+    rec = pycolmap.Reconstruction()
+    for ci, c in enumerate(exported):
+        rec.add_camera_with_trivial_rig(to_pycolmap_camera(c, model, ci + 1))
+    for i, fr in enumerate(frames):
+        uv = keypoints.get(i, np.zeros((0, 2)))
+        image = pycolmap.Image(name=fr.name, keypoints=np.ascontiguousarray(uv, dtype=np.float64),
+                               camera_id=int(cam_idx[i]) + 1, image_id=i + 1)
+        rec.add_image_with_trivial_frame(image, _rigid3d(T[i]))
+    return rec
+
+
+def colmap_frames_model(frames: Sequence[Frame], cam_from_world: np.ndarray, camera: Camera | Sequence[Camera],
+                        image_size: Optional[tuple[int, int]] = None, settings: Optional[ExportSettings] = None,
+                        *, camera_assignment: Optional[Sequence[int]] = None):
+    """The cameras and images that :func:`write_colmap_model` writes for these arguments, without
+    keypoints or points3D, as a pycolmap.Reconstruction (in memory).
+
+    Everything that depends on the cameras alone (the undistorted images) can start from it
+    while the points3D are still being chosen. Raises ExportError as write_colmap_model does.
+    """
+    settings = settings or ExportSettings()
+    frames = list(frames)
+    T, working, cam_idx = _check_frames(frames, cam_from_world, camera, camera_assignment)
+    exported = export_cameras(working, image_size, settings.camera_model)
+    return _frames_reconstruction(frames, T, exported, cam_idx, settings.camera_model)
+
+
 def write_colmap_model(
     out_dir: str | os.PathLike,
     frames: Sequence[Frame],
@@ -360,29 +425,7 @@ def write_colmap_model(
     out_dir = Path(out_dir)
     frames = list(frames)
     n = len(frames)
-    T = np.asarray(cam_from_world, dtype=np.float64)
-    if T.shape != (n, 4, 4):
-        raise ExportError(f"cam_from_world must be [{n}, 4, 4] (one per frame), got {T.shape}")
-    if not np.isfinite(T).all():
-        bad = [frames[i].name for i in np.nonzero(~np.isfinite(T).all((1, 2)))[0][:5]]
-        raise ExportError(f"non-finite poses for frames {bad}")
-    if n == 0:
-        raise ExportError("no frames to export")
-    if len({f.name for f in frames}) != n:
-        raise ExportError("frame names must be unique (they become COLMAP image names)")
-
-    if isinstance(camera, Camera):
-        working = [camera]
-        cam_idx = np.zeros(n, dtype=np.int64)
-    else:
-        working = list(camera)
-        if camera_assignment is None:
-            if len(working) != 1:
-                raise ExportError("several cameras need camera_assignment (camera index per frame)")
-            camera_assignment = [0] * n
-        cam_idx = np.asarray(camera_assignment, dtype=np.int64)
-        if cam_idx.shape != (n,) or cam_idx.min() < 0 or cam_idx.max() >= len(working):
-            raise ExportError(f"camera_assignment must be [{n}] indices < {len(working)}")
+    T, working, cam_idx = _check_frames(frames, cam_from_world, camera, camera_assignment)
     model = settings.camera_model
     exported = export_cameras(working, image_size, model)
 
@@ -413,15 +456,10 @@ def write_colmap_model(
         s = np.array([e.width / w.width, e.height / w.height])
         keypoints[int(f)] = (local, (uv + 0.5) * s)
 
-    rec = pycolmap.Reconstruction()
-    for ci, c in enumerate(exported):
-        rec.add_camera_with_trivial_rig(to_pycolmap_camera(c, model, ci + 1))
+    rec = _frames_reconstruction(frames, T, exported, cam_idx, model, {f: uv for f, (_, uv) in keypoints.items()})
     obs_point, obs_image, obs_key = [], [], []  # one entry per observation: point, image id, keypoint
-    for i, fr in enumerate(frames):
-        local, uv = keypoints.get(i, (np.zeros(0, np.int64), np.zeros((0, 2))))
-        image = pycolmap.Image(name=fr.name, keypoints=np.ascontiguousarray(uv, dtype=np.float64),
-                               camera_id=int(cam_idx[i]) + 1, image_id=i + 1)
-        rec.add_image_with_trivial_frame(image, _rigid3d(T[i]))
+    for i in range(n):
+        local = keypoints[i][0] if i in keypoints else np.zeros(0, np.int64)
         obs_point.append(local)
         obs_image.append(np.full(len(local), i + 1, dtype=np.int64))
         obs_key.append(np.arange(len(local), dtype=np.int64))

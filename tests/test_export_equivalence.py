@@ -2,17 +2,27 @@
 
 * ``project_frame`` (one mask, one gather, on columns) against the straightforward
   projection through :meth:`Camera.project`;
-* the visibility test on several threads against one thread.
+* the visibility test on several threads against one thread;
+* the undistorted dataset written in two passes on a thread (images first, from the cameras
+  alone) against the one-call writer.
 """
 
 from __future__ import annotations
+
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from colmap_vggtgs.camera import Camera
+from colmap_vggtgs.config import ExportSettings
+from colmap_vggtgs.errors import ExportError
 from colmap_vggtgs.exporters import colmap_model
-from colmap_vggtgs.exporters.colmap_model import _undistorted_bounds, project_frame, select_points
+from colmap_vggtgs.exporters.colmap_model import (
+    _undistorted_bounds, colmap_frames_model, project_frame, select_points, write_colmap_model)
+from colmap_vggtgs.exporters.images import link_images
+from colmap_vggtgs.exporters.undistort import UndistortedWriter, write_undistorted
 from colmap_vggtgs.exporters.groundtruth import gaussians_from_depth
 from colmap_vggtgs.geometry import se3_exp
 from colmap_vggtgs.synthetic import make_sequence
@@ -75,3 +85,67 @@ def test_threaded_visibility_equals_one_thread(scene, monkeypatch, use_depth):
     assert len(one[2]) == len(three[2]) == n
     for (ia, ua), (ib, ub) in zip(one[2], three[2]):
         assert np.array_equal(ia, ib) and np.array_equal(ua, ub)
+
+
+def _tree(root: Path) -> dict[str, bytes]:
+    out = {}
+    for dirpath, _, files in os.walk(root):
+        for f in files:
+            p = Path(dirpath) / f
+            out[str(p.relative_to(root))] = p.read_bytes()
+    return out
+
+
+def _same_tree(a: Path, b: Path) -> None:
+    ta, tb = _tree(a), _tree(b)
+    assert sorted(ta) == sorted(tb)
+    assert [k for k in ta if ta[k] != tb[k]] == []
+
+
+@pytest.fixture(scope="module")
+def exported(scene, tmp_path_factory):
+    """A run folder with OUT/images and OUT/sparse/0 of the synthetic scene (distorted camera)."""
+    seq, g = scene
+    folder = seq.write(tmp_path_factory.mktemp("input"))
+    out = tmp_path_factory.mktemp("out")
+    frames = seq.frames()
+    assert all(Path(f.path).parent == folder for f in frames)
+    link_images(out, frames)
+    settings = ExportSettings(max_points=800)
+    info = write_colmap_model(out, frames, seq.cam_from_world, seq.camera, g, keyframe_depths=seq.depth,
+                              settings=settings)
+    frames_model = lambda: colmap_frames_model(frames, seq.cam_from_world, seq.camera, settings=settings)  # noqa: E731
+    return out, info, frames_model
+
+
+@pytest.mark.parametrize("keep_stereo", [False, True])
+def test_two_pass_undistortion_writes_the_same_files(exported, tmp_path, keep_stereo):
+    out, info, frames_model = exported
+    one = write_undistorted(out, keep_stereo=keep_stereo)
+    os.replace(one, tmp_path / "one")
+    with UndistortedWriter(out, frames_model(), keep_stereo=keep_stereo) as w:
+        w.model_written(num_points3D=info.num_points3D)
+        two = w.result()
+    assert two == out / "undistorted" and info.num_points3D > 100
+    _same_tree(tmp_path / "one", two)
+    assert [p.name for p in out.iterdir() if p.name.startswith(".tmp-")] == []
+
+
+def test_undistortion_writer_closed_early_or_failing_leaves_nothing(exported, tmp_path):
+    out, info, frames_model = exported
+    os.symlink(out / "images", tmp_path / "images")
+    with UndistortedWriter(tmp_path, frames_model()) as w:
+        pass  # left before the model was written: cancelled
+    with pytest.raises(ExportError):
+        w.result()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["images"]
+    with UndistortedWriter(tmp_path, frames_model()) as w:  # a model that is not there
+        w.model_written(tmp_path / "sparse" / "0")
+        with pytest.raises(ExportError, match="no COLMAP model"):
+            w.result()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["images"]
+    with UndistortedWriter(tmp_path, frames_model()) as w:  # the wrong model: the check catches it
+        w.model_written(out / "sparse" / "0", num_points3D=info.num_points3D + 1)
+        with pytest.raises(ExportError, match="points3D"):
+            w.result()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["images"]
