@@ -190,8 +190,9 @@ class GNASettings:
     # Synthetic: same scene 0.99 / 0.64, other scene 0.41-0.51 / 0.02-0.06; fr1/rpy (COLMAP
     # frontend) retrieved loops 0.16-0.78 / 0.30-0.65, consecutive submaps 0.13-0.74 / 0.17-0.63.
     # share of Gaussians with a counterpart (an overlap exists; the colour check rejects other
-    # scenes): 0.15 keeps fr1/rpy's loop 4 <-> 2 (16 %) once window 6's misregistered frames are dropped
-    min_inlier_fraction: float = 0.15
+    # scenes): fr1/rpy's loop 4 <-> 2 gives 14-16 % from run to run (GPU BA is not bitwise
+    # repeatable), so 0.15 accepted it in some runs only (ATE 0.036 with it, 0.041-0.042 m without)
+    min_inlier_fraction: float = 0.10
     min_color_correlation: float = 0.15  # luminance correlation of the counterpart pairs (the same scene)
 
     def validate(self) -> None:

@@ -173,12 +173,18 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
             executor = distributed.LocalProcessExecutor(processes, device, warm_up=(settings.ba, *source.size))
         # With the BA in this process the GPU warms up here while keyframes are selected
         # (started during the frame listing it slowed that down 5x on an H100 box). With BA
-        # workers this process needs the GPU only from the alignment on: its warm-up waits for
-        # the keyframes (it held them up 4 -> 11 s on an H200 box) and runs while priors are
-        # computed.
+        # workers this process needs the GPU only from the alignment on, and its warm-up (much
+        # Python: it holds the interpreter lock) waits until this thread only waits for priors:
+        # during the keyframes it held them up 4 -> 11 s on an H200 box, and the loading of the
+        # windows' images 2.8 -> 8.9 s on an H100 box.
         warm = None
         if device.type == "cuda" and executor is None:
             warm = _start_warm_up(device, settings, source.size)
+        deferred_warm: list = []
+
+        def start_deferred_warm_up() -> None:
+            if device.type == "cuda" and warm is None and not deferred_warm:
+                deferred_warm.append(_start_warm_up(device, settings, source.size))
         frames: list[Frame] = source.frames
         log.info("%d frames from %s at working resolution %dx%d", len(frames), input_path, *source.size)
 
@@ -212,8 +218,6 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         if warm is not None:
             with timer.stage("warm_up"):  # what is left of it after frames and keyframes
                 warm.join()
-        elif device.type == "cuda":
-            warm = _start_warm_up(device, settings, source.size)
         # 3. priors + submap BA (retrieval features and sequential GNA start alongside) ----------
         from .globalmap import AlignmentPrefetch
 
@@ -222,7 +226,9 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
             submaps, events, frontend_name = _run_submaps(frames, source, windows, settings, device, out_dir,
                                                           resume, progress, timer, workers=workers,
                                                           ray_address=ray_address, frontend=frontend,
-                                                          prefetch=prefetch, executor=executor)
+                                                          prefetch=prefetch, executor=executor,
+                                                          on_first_wait=start_deferred_warm_up)
+            warm = warm or (deferred_warm[0] if deferred_warm else None)
             frontend_name = frontend_name or state.get("frontend", "")
             if not submaps:
                 raise OptimizationError("no window could be reconstructed (see run.log): "
@@ -307,13 +313,16 @@ def _start_warm_up(device, settings: Settings, size: tuple[int, int]):
 
 def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: Path, resume: bool,
                  progress: bool, timer: _Timer, workers: int = 1, ray_address=None, frontend=None,
-                 prefetch=None, executor=None):
+                 prefetch=None, executor=None, on_first_wait: Optional[Callable[[], None]] = None):
     """Priors on the driver, bundle adjustment through an executor (in process; local worker
     processes, ``executor``, a ``distributed.LocalProcessExecutor`` started by the caller; or
     Ray tasks with ``workers > 1`` / ``ray_address``: the frontend of window i+1 runs while the
     BA of window i does). Finished submaps come back as ``distributed.StoredSubmap``s: their
     Gaussians and depth stay in ``OUT/submaps/NNN`` until a later stage reads them.
-    ``prefetch`` (an ``AlignmentPrefetch``) is told every window's images and outcome."""
+    ``prefetch`` (an ``AlignmentPrefetch``) is told every window's images and outcome;
+    ``on_first_wait`` is called once, when this thread first waits for a prior."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from . import distributed
     from .frontend import make_frontend
     from .mapping.store import load_submap
@@ -381,6 +390,9 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
     queue: deque = deque()
     upcoming = iter(todo)
     ahead = 1
+    # a window's images are decoded on threads (OpenCV leaves the interpreter lock free); a
+    # video decodes one frame at a time
+    loader = ThreadPoolExecutor(4, thread_name_prefix="window-images") if getattr(source, "kind", "video") != "video" else None
 
     def fill() -> None:
         while len(queue) < ahead:
@@ -389,7 +401,8 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
                 return
             wframes = [frames[i] for i in windows[wi]]
             with timer.stage("load_images"):
-                images = np.stack([source.load(f) for f in wframes])
+                images = np.stack(list(loader.map(source.load, wframes)) if loader is not None
+                                  else [source.load(f) for f in wframes])
             if prefetch is not None:
                 prefetch.add_images([f.index for f in wframes], images)
             fut = frontend.submit(wframes, images) if ahead > 1 else None
@@ -417,6 +430,9 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
             log.info("window %d/%d: %d keyframes (frames %d..%d)", wi + 1, len(windows), len(window),
                      window[0], window[-1])
             try:
+                if on_first_wait is not None:
+                    on_first_wait()
+                    on_first_wait = None
                 with timer.stage("frontend"):  # with submit: the wait for a prior computed ahead
                     if fut is not None:
                         prior = fut.result()
@@ -454,6 +470,8 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
         raise
     finally:
         queue.clear()
+        if loader is not None:
+            loader.shutdown(wait=True)
         if callable(getattr(frontend, "close", None)):
             frontend.close()
         if hasattr(frontend, "busy_seconds") and ahead > 1:
