@@ -114,7 +114,7 @@ def export_run(*, out_dir: Path, input_path: Path, frames: list[Frame], load_ima
                                   image_size=original_size, settings=ex, camera_assignment=assignment,
                                   keyframe_indices=kf, keyframe_depths=depths, seed=settings.seed)
         if undistort is not None:
-            undistort.model_written(info.path, num_points3D=info.num_points3D)
+            undistort.model_written(info.path, num_images=info.num_images, num_points3D=info.num_points3D)
         if gaussians_world is not None:
             write_gaussians_ply(out_dir / "gaussians.ply", gaussians_world)
         write_calibration(out_dir, camera, model, image_size=original_size, submaps=submaps)

@@ -24,7 +24,13 @@ Usage::
 
     python examples/bench_export.py /work/exp/s8/gap20c /tmp/export_out [--repeat 3]
 
-OUT is overwritten. Compare two exports with ``examples/compare_exports.py``.
+OUT is overwritten. Compare two exports with ``examples/compare_exports.py``. To time an
+older commit's export on the same inputs, unpack it and put it first on the path (the
+editable install maps ``colmap_vggtgs.exporters`` to ``exporters/``, so link it in)::
+
+    git archive REV | tar -x -C /tmp/old
+    ln -s ../exporters /tmp/old/colmap_vggtgs/exporters; ln -s ../cli /tmp/old/colmap_vggtgs/cli
+    PYTHONPATH=/tmp/old python examples/bench_export.py RUN /tmp/x
 """
 
 from __future__ import annotations

@@ -86,8 +86,9 @@ def _check_inputs(model_dir: Path, image_dir: Path) -> None:
         raise ExportError(f"no image folder {image_dir} to undistort")
 
 
-def _finish_folder(tmp: Path, final: Path, keep_stereo: bool, num_points3D: Optional[int] = None) -> None:
-    _verify_undistorted(tmp, final, num_points3D)
+def _finish_folder(tmp: Path, final: Path, keep_stereo: bool, num_images: Optional[int] = None,
+                   num_points3D: Optional[int] = None) -> None:
+    _verify_undistorted(tmp, final, num_images, num_points3D)
     if not keep_stereo:
         shutil.rmtree(tmp / "stereo", ignore_errors=True)
         for p in tmp.glob("run-colmap-*.sh"):
@@ -145,7 +146,7 @@ class UndistortedWriter:
         self._max_image_size = int(max_image_size)
         self._keep_stereo = keep_stereo
         self._first_image = frames_model.images[min(frames_model.reg_image_ids())].name
-        self._model: Optional[tuple[Path, int]] = None  # (model folder, points3D) once written
+        self._model: Optional[tuple] = None  # (model folder, images, points3D) once written
         self._go = threading.Event()  # set by model_written or close
         self._cancelled = False
         self._cancel = pycolmap.CancellationToken()
@@ -154,11 +155,13 @@ class UndistortedWriter:
         self._thread = threading.Thread(target=self._run, args=(frames_model,), name="export-undistort", daemon=True)
         self._thread.start()
 
-    def model_written(self, model_dir: str | os.PathLike | None = None, num_points3D: Optional[int] = None) -> None:
-        """``OUT/sparse/0`` (or ``model_dir``) is complete: finish from it. ``num_points3D``, if
-        given, is checked against the undistorted model."""
+    def model_written(self, model_dir: str | os.PathLike | None = None, *, num_images: Optional[int] = None,
+                      num_points3D: Optional[int] = None) -> None:
+        """``OUT/sparse/0`` (or ``model_dir``) is complete: finish from it. ``num_images`` and
+        ``num_points3D``, if given, are checked against the undistorted model (the second pass
+        relies on COLMAP writing the whole reconstruction)."""
         model_dir = Path(model_dir) if model_dir else self.out_dir / "sparse" / "0"
-        self._model = (model_dir, num_points3D)
+        self._model = (model_dir, num_images, num_points3D)
         self._go.set()
 
     def result(self, timeout: Optional[float] = None) -> Path:
@@ -208,7 +211,7 @@ class UndistortedWriter:
                     raise images.exception()
                 if self._model is None or self._cancelled:
                     raise ExportError(f"writing {final} was cancelled")
-                model_dir, num_points3D = self._model
+                model_dir, num_images, num_points3D = self._model
                 _check_inputs(model_dir, self._image_dir)
                 # pass 2, here and while pass 1 may still run (its reading and writing of the model
                 # use one core): the undistorted full reconstruction, and one image warped again
@@ -231,7 +234,7 @@ class UndistortedWriter:
             for p in _model_files(model_pass / "sparse", final):
                 os.replace(p, sparse / "0" / p.name)
             shutil.rmtree(model_pass)
-            _finish_folder(tmp, final, self._keep_stereo, num_points3D)
+            _finish_folder(tmp, final, self._keep_stereo, num_images, num_points3D)
         log.info("undistorted PINHOLE dataset -> %s (images %.1f s; model %.1f s, from the model's arrival)",
                  final, self.seconds["images"], self.seconds["model"])
         return final
@@ -265,9 +268,10 @@ def _lower_priority() -> None:
         log.debug("could not lower the undistortion's priority: %s", e)
 
 
-def _verify_undistorted(tmp: Path, final: Path, num_points3D: Optional[int] = None) -> None:
+def _verify_undistorted(tmp: Path, final: Path, num_images: Optional[int] = None,
+                        num_points3D: Optional[int] = None) -> None:
     """COLMAP does not report failed writes (full disk): read the model back, check every image
-    (and the number of points3D when given)."""
+    (and the numbers of images and points3D when given)."""
     import pycolmap
 
     try:
@@ -276,9 +280,9 @@ def _verify_undistorted(tmp: Path, final: Path, num_points3D: Optional[int] = No
     except Exception as e:  # truncated files raise anything from IndexError to RuntimeError
         raise ExportError(f"writing the undistorted dataset to {final} failed: its model does not read back "
                           f"({shutil.disk_usage(tmp).free / 2**20:.1f} MiB free on that disk)") from e
-    if num_points3D is not None and rec.num_points3D() != num_points3D:
-        raise ExportError(f"the undistorted model in {final} has {rec.num_points3D()} points3D, "
-                          f"its source {num_points3D}")
+    for what, got, want in (("images", len(names), num_images), ("points3D", rec.num_points3D(), num_points3D)):
+        if want is not None and got != want:
+            raise ExportError(f"the undistorted model in {final} has {got} {what}, its source {want}")
     bad = [n for n in names if not (tmp / "images" / n).is_file() or (tmp / "images" / n).stat().st_size == 0]
     if bad:
         raise ExportError(f"writing the undistorted dataset to {final} failed for {len(bad)} images, e.g. {bad[0]} "

@@ -118,13 +118,27 @@ def exported(scene, tmp_path_factory):
     return out, info, frames_model
 
 
+def test_frames_model_has_the_cameras_and_images_of_the_written_model(exported):
+    import pycolmap
+
+    out, info, frames_model = exported
+    a, b = frames_model(), pycolmap.Reconstruction(str(info.path))
+    assert a.num_points3D() == 0 and sorted(a.cameras) == sorted(b.cameras) and sorted(a.images) == sorted(b.images)
+    for cid in a.cameras:
+        assert a.cameras[cid].model == b.cameras[cid].model and np.array_equal(a.cameras[cid].params, b.cameras[cid].params)
+    for iid in a.images:
+        ia, ib = a.images[iid], b.images[iid]
+        assert (ia.name, ia.camera_id) == (ib.name, ib.camera_id)
+        assert np.array_equal(ia.cam_from_world().matrix(), ib.cam_from_world().matrix())
+
+
 @pytest.mark.parametrize("keep_stereo", [False, True])
 def test_two_pass_undistortion_writes_the_same_files(exported, tmp_path, keep_stereo):
     out, info, frames_model = exported
     one = write_undistorted(out, keep_stereo=keep_stereo)
     os.replace(one, tmp_path / "one")
     with UndistortedWriter(out, frames_model(), keep_stereo=keep_stereo) as w:
-        w.model_written(num_points3D=info.num_points3D)
+        w.model_written(num_images=info.num_images, num_points3D=info.num_points3D)
         two = w.result()
     assert two == out / "undistorted" and info.num_points3D > 100
     _same_tree(tmp_path / "one", two)
@@ -144,8 +158,9 @@ def test_undistortion_writer_closed_early_or_failing_leaves_nothing(exported, tm
         with pytest.raises(ExportError, match="no COLMAP model"):
             w.result()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["images"]
-    with UndistortedWriter(tmp_path, frames_model()) as w:  # the wrong model: the check catches it
-        w.model_written(out / "sparse" / "0", num_points3D=info.num_points3D + 1)
-        with pytest.raises(ExportError, match="points3D"):
-            w.result()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["images"]
+    for key, what in (("num_points3D", "points3D"), ("num_images", "images")):  # the wrong model: caught
+        with UndistortedWriter(tmp_path, frames_model()) as w:
+            w.model_written(out / "sparse" / "0", **{key: getattr(info, key) + 1})
+            with pytest.raises(ExportError, match=f"has .* {what}, its source"):
+                w.result()
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["images"]
