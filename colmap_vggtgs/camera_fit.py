@@ -29,9 +29,10 @@ def _grid_rays(camera: Camera, nx: int = 41, ny: int = 31) -> np.ndarray:
     return camera.unproject(px), px
 
 
-def projection_difference(a: Camera, b: Camera) -> float:
-    """Mean pixel distance between projecting a's grid rays through a and through b (same size)."""
-    xy, px = _grid_rays(a)
+def projection_difference(a: Camera, b: Camera, grid=None) -> float:
+    """Mean pixel distance between projecting a's grid rays through a and through b (same size);
+    ``grid``: a's ``_grid_rays`` when already computed."""
+    xy, px = _grid_rays(a) if grid is None else grid
     pts = np.concatenate([xy, np.ones_like(xy[:, :1])], 1)
     uv, valid = b.project(pts)
     if not valid.any():
@@ -50,11 +51,12 @@ def consensus_camera(cameras: Sequence[Camera]) -> Camera:
     if len(cameras) == 1:
         return cameras[0]
     n = len(cameras)
+    grids = [_grid_rays(c) for c in cameras]  # the unprojection (iterative) once per camera
     d = np.zeros((n, n))
     for i in range(n):
         for j in range(n):
             if i != j:
-                d[i, j] = projection_difference(cameras[i], cameras[j])
+                d[i, j] = projection_difference(cameras[i], cameras[j], grids[i])
     sym = d + d.T
     cost = np.array([np.median(np.delete(sym[i], i)) for i in range(n)])
     best = int(np.argmin(cost))
