@@ -49,8 +49,10 @@ from .types import SubmapResult, WindowPrior
 
 log = logging.getLogger(__name__)
 
-# ba.processes = 0 on CUDA: worker processes sharing the GPU (fr1/rpy, H100: see the README)
-AUTO_GPU_PROCESSES = 3
+# ba.processes = 0 on CUDA: worker processes sharing the GPU. Full fr1/rpy on one H100 (16
+# cores): 4 processes 71.6 s, 3 processes 79.8 s (first run on the machine, cold kernel caches),
+# in process 96.2 s; the first jobs of 3 processes were CPU-starved by the 12 COLMAP windows
+AUTO_GPU_PROCESSES = 4
 MAX_RETRIES = 3  # Ray retries of a BA task whose worker died (not of exceptions it raised)
 CACHE_SIZE = 4  # submaps whose Gaussians and depth the driver keeps in memory at once
 INSTALL_HINT = "pip install colmap-vggtgs[distributed]"
