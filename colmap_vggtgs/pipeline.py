@@ -392,7 +392,8 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
     ahead = 1
     # a window's images are decoded on threads (OpenCV leaves the interpreter lock free); a
     # video decodes one frame at a time
-    loader = ThreadPoolExecutor(4, thread_name_prefix="window-images") if getattr(source, "kind", "video") != "video" else None
+    sequential = getattr(source, "kind", "video") == "video"
+    loader = None if sequential else ThreadPoolExecutor(4, thread_name_prefix="window-images")
 
     def fill() -> None:
         while len(queue) < ahead:
