@@ -140,7 +140,11 @@ def export_run(*, out_dir: Path, input_path: Path, frames: list[Frame], load_ima
         for e in events if e.get("kind") in ("frontend_failure", "ba_failure")]
     summary["alignment"] = {"sequential": align_report.get("sequential", []),
                             "breaks": align_report.get("breaks", []),
-                            "pose_graph": align_report.get("pose_graph", {})}
+                            "pose_graph": align_report.get("pose_graph", {}),
+                            # x_world = s R x_submap + t, for each OUT/submaps/NNN (NNN = submap)
+                            "world_from_submap": [
+                                {"submap": int(sub.index), "s": float(G.s), "R": np.asarray(G.R).tolist(),
+                                 "t": np.asarray(G.t).tolist()} for sub, G in zip(submaps, world_from_submap)]}
     summary["export"] = {"camera_refit_rms_px": refit_rms, "image_size": list(original_size)}
     write_report(out_dir, summary, figures)
     runfolder.write_json_atomic(out_dir / "summary.json", summary)

@@ -81,6 +81,25 @@ def test_run_folder_is_complete_and_loads_in_pycolmap(full_run, sequence_folder)
 
 
 @pytest.mark.slow
+def test_summary_gives_each_submaps_world_transform(full_run):
+    """summary.json's world_from_submap takes every OUT/submaps/NNN map onto the exported
+    merged map (gaussians.ply is the concatenation of the transformed submaps)."""
+    from colmap_vggtgs.exporters.ply import read_gaussians_ply
+    from colmap_vggtgs.geometry import Sim3
+    from colmap_vggtgs.mapping.store import load_submap
+
+    entries = json.loads((full_run / "summary.json").read_text())["alignment"]["world_from_submap"]
+    folders = sorted(f for f in (full_run / "submaps").iterdir() if not f.name.startswith("."))
+    assert [e["submap"] for e in entries] == [int(f.name) for f in folders] and len(entries) >= 2
+    merged = np.asarray(read_gaussians_ply(full_run / "gaussians.ply").means, np.float64)
+    mapped = np.concatenate([Sim3(e["s"], np.array(e["R"]), np.array(e["t"])).apply(
+        np.asarray(load_submap(f).gaussians.means, np.float64)) for e, f in zip(entries, folders)])
+    assert mapped.shape == merged.shape
+    extent = np.ptp(merged, axis=0).max()
+    assert np.abs(mapped - merged).max() < 1e-5 * extent
+
+
+@pytest.mark.slow
 def test_accuracy_against_ground_truth(full_run, sequence_folder):
     from colmap_vggtgs.eval.evaluate import evaluate
 
