@@ -7,7 +7,8 @@ Rebuilds what the pipeline hands to ``export_run`` from the run folder RUN:
 * submaps: ``RUN/submaps/NNN``, as the pipeline holds them (``distributed.StoredSubmap``:
   Gaussians and depth read back from the folder when used, through its small cache);
 * ``cam_from_world`` of every frame: ``RUN/sparse/0`` (image id = frame position + 1);
-* ``world_from_submap``: not stored in the run folder, so recovered per submap from the
+* ``world_from_submap``: ``RUN/summary.json`` (``alignment.world_from_submap``, since 887838b);
+  for older runs, which do not store it, recovered per submap from the
   submap's keyframe poses and the world ones of the keyframes it posed (the
   overlap keyframe keeps its earlier submap's pose, so only keyframes owned by the submap
   count); the keyframe poses are exactly ``world_from_submap`` applied to the submap's poses,
@@ -75,8 +76,9 @@ def load_inputs(run: Path) -> dict:
     def centres(T: np.ndarray) -> np.ndarray:
         return -np.einsum("nji,nj->ni", T[:, :3, :3], T[:, :3, 3])
 
+    stored = (summary.get("alignment") or {}).get("world_from_submap")
     world_from_submap, owned, worst = [], set(), 0.0
-    for s in submaps:
+    for s in submaps if not stored else []:
         rows = [j for j, fi in enumerate(s.frame_indices) if int(fi) not in owned]
         fi = [int(s.frame_indices[j]) for j in rows]
         owned.update(int(f) for f in s.frame_indices)
@@ -92,7 +94,13 @@ def load_inputs(run: Path) -> dict:
         T = G.transform_cam_from_world(np.asarray(s.cam_from_world)[rows])
         worst = max(worst, float(np.abs(T - cam_from_world[fi]).max()))
         world_from_submap.append(G)
-    print(f"world_from_submap recovered for {len(submaps)} submaps; largest keyframe pose residual {worst:.2e}")
+    if stored:
+        by_index = {int(e["submap"]): e for e in stored}
+        world_from_submap = [Sim3(float(by_index[s.index]["s"]), np.array(by_index[s.index]["R"]),
+                                  np.array(by_index[s.index]["t"])) for s in submaps]
+        print(f"world_from_submap of {len(submaps)} submaps from summary.json")
+    else:
+        print(f"world_from_submap recovered for {len(submaps)} submaps; largest keyframe pose residual {worst:.2e}")
 
     kf = sorted({int(f) for s in submaps for f in s.frame_indices})
     loops = summary.get("loops", {})
