@@ -169,7 +169,7 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
 
         local = workers == 1 and not ray_address
         processes = distributed.local_processes(settings.ba.processes, device) if local else 1
-        if processes > 1:
+        if processes > 1 and not _every_submap_saved(out_dir, resume, len(source.frames)):
             executor = distributed.LocalProcessExecutor(processes, device, warm_up=(settings.ba, *source.size))
         # With the BA in this process the GPU warms up here while keyframes are selected
         # (started during the frame listing it slowed that down 5x on an H100 box). With BA
@@ -290,6 +290,14 @@ def _load_json(path: Path):
         return json.loads(Path(path).read_text())
     except (OSError, ValueError):
         return None
+
+
+def _every_submap_saved(out_dir: Path, resume: bool, num_frames: int) -> bool:
+    """A resumed run whose windows all have their submap folder (a re-export): no BA to run."""
+    kf_state = _load_json(out_dir / "keyframes.json") if resume else None
+    if not kf_state or kf_state.get("num_frames") != num_frames:
+        return False
+    return all((out_dir / "submaps" / f"{wi:03d}").is_dir() for wi in range(len(kf_state.get("windows", []))))
 
 
 def _start_warm_up(device, settings: Settings, size: tuple[int, int]):

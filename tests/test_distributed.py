@@ -150,6 +150,11 @@ def test_local_worker_processes_give_the_same_model_as_in_process(sequence, refe
     workers = {ln.rsplit(" on ", 1)[1].split()[0] for ln in log.splitlines() if "bundle adjustment finished on" in ln}
     assert len(workers) == 2, f"both processes should have run jobs: {workers}"
     assert "colmap_vggtgs.mapping.ba: submap 1" in log, "the workers' log lines belong in run.log"
+    # re-exporting the finished run (--resume) starts no worker process: there is no BA left
+    _reconstruct(sequence, out, _settings().merged({"ba": {"processes": 2}}), resume=True)
+    assert (out / "COMPLETE").exists()
+    assert (out / "run.log").read_text().count("bundle adjustment on 2 worker processes") == 1
+    _assert_same_model(reference, out)
 
 
 def test_a_dead_local_worker_stops_the_run_with_finished_submaps_kept(sequence, reference, tmp_path,
