@@ -315,6 +315,17 @@ class LocalProcessExecutor:
             wait(list(self._futures))
             self._futures.clear()
 
+    def abort(self) -> None:
+        """Stop at once (Ctrl-C, an unexpected error): the jobs are abandoned and the worker
+        processes terminated (a worker turns a Ctrl-C into its job's result and would go on)."""
+        for fut in self._futures:
+            fut.cancel()
+        self._futures.clear()
+        for proc in list(getattr(self._pool, "_processes", {}).values()):  # no public API before 3.14
+            if proc.is_alive():
+                proc.terminate()
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
         self._futures.clear()

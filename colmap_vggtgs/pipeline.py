@@ -477,6 +477,10 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
     except ColmapVggtgsError:
         executor.drain()  # tasks still running save their submaps, for --resume
         raise
+    except BaseException:  # Ctrl-C or a bug: stop the BA workers now (finished submaps are kept)
+        if callable(getattr(executor, "abort", None)):
+            executor.abort()
+        raise
     finally:
         queue.clear()
         if loader is not None:

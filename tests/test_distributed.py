@@ -135,6 +135,13 @@ def _dying_job(job, progress=None):
     return run_ba_job(job, progress=progress)
 
 
+def _sleeping_job(job, progress=None):
+    """A job that would run for a minute (module level: a local worker imports it)."""
+    import time
+
+    time.sleep(60)
+
+
 def _calls(marker_dir: Path, kind: str = "ran") -> list[int]:
     return sorted(int(p.name.split("-")[1]) for p in marker_dir.glob(f"{kind}-*"))
 
@@ -176,6 +183,30 @@ def test_a_dead_local_worker_stops_the_run_with_finished_submaps_kept(sequence, 
     _reconstruct(sequence, out, settings, resume=True)
     assert (out / "COMPLETE").exists()
     _assert_same_model(reference, out)
+
+
+def test_aborting_local_workers_stops_running_jobs_at_once():
+    """Ctrl-C in the pipeline aborts the executor: running jobs must not be waited for (a
+    worker turns a KeyboardInterrupt into its job's result and goes on)."""
+    import time
+
+    from colmap_vggtgs.config import BASettings
+    from colmap_vggtgs.distributed import BAJob, LocalProcessExecutor
+
+    ex = LocalProcessExecutor(2, "cpu")
+    for wi in range(3):
+        ex.submit(_sleeping_job, BAJob(index=wi, prior=None, settings=BASettings(), seed=0, folder="", device="cpu"))
+    time.sleep(3)  # the workers have started and picked jobs up
+    procs = list(ex._pool._processes.values())
+    assert len(procs) == 2 and all(p.is_alive() for p in procs)
+    t0 = time.perf_counter()
+    ex.abort()
+    ex.close()
+    for p in procs:
+        p.join(timeout=10)
+    assert not any(p.is_alive() for p in procs)
+    assert time.perf_counter() - t0 < 10, "abort waited for the running jobs"
+    assert ex.pending() == 0
 
 
 @needs_ray
