@@ -177,14 +177,9 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         # Python: it holds the interpreter lock) waits until this thread only waits for priors:
         # during the keyframes it held them up 4 -> 11 s on an H200 box, and the loading of the
         # windows' images 2.8 -> 8.9 s on an H100 box.
-        warm = None
-        if device.type == "cuda" and executor is None:
-            warm = _start_warm_up(device, settings, source.size)
-        deferred_warm: list = []
-
-        def start_deferred_warm_up() -> None:
-            if device.type == "cuda" and warm is None and not deferred_warm:
-                deferred_warm.append(_start_warm_up(device, settings, source.size))
+        warm = _WarmUp(device, settings, source.size) if device.type == "cuda" else None
+        if warm is not None and executor is None:
+            warm.start()
         frames: list[Frame] = source.frames
         log.info("%d frames from %s at working resolution %dx%d", len(frames), input_path, *source.size)
 
@@ -215,9 +210,8 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         runfolder.update_state(out_dir, stage="submaps", num_frames=len(frames), num_keyframes=len(keyframes),
                                num_windows=len(windows))
 
-        if warm is not None:
-            with timer.stage("warm_up"):  # what is left of it after frames and keyframes
-                warm.join()
+        if warm is not None and executor is None:
+            warm.join(timer)  # what is left of it after frames and keyframes
         # 3. priors + submap BA (retrieval features and sequential GNA start alongside) ----------
         from .globalmap import AlignmentPrefetch
 
@@ -227,17 +221,15 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
                                                           resume, progress, timer, workers=workers,
                                                           ray_address=ray_address, frontend=frontend,
                                                           prefetch=prefetch, executor=executor,
-                                                          on_first_wait=start_deferred_warm_up)
-            warm = warm or (deferred_warm[0] if deferred_warm else None)
+                                                          on_first_wait=warm.start if warm is not None else None)
             frontend_name = frontend_name or state.get("frontend", "")
             if not submaps:
                 raise OptimizationError("no window could be reconstructed (see run.log): "
                                         "the frontend failed on every window")
 
             # 4. alignment, loops, pose graph -------------------------------------------------
-            if warm is not None and warm.is_alive():
-                with timer.stage("warm_up"):
-                    warm.join()
+            if warm is not None:
+                warm.join(timer)
             runfolder.update_state(out_dir, stage="alignment")
             with timer.stage("alignment"):
                 world_from_submap, align_report = _align_submaps(submaps, source, settings, device,
@@ -300,23 +292,37 @@ def _every_submap_saved(out_dir: Path, resume: bool, num_frames: int) -> bool:
     return all((out_dir / "submaps" / f"{wi:03d}").is_dir() for wi in range(len(kf_state.get("windows", []))))
 
 
-def _start_warm_up(device, settings: Settings, size: tuple[int, int]):
-    """A thread that warms the GPU up (CUDA context, kernel compilation) with a tiny BA at the
-    working size ``(W, H)`` while keyframes are selected; best effort (a failure is logged, the
-    BA then pays the cost itself)."""
-    import threading
+class _WarmUp:
+    """This process's GPU warm-up (CUDA context, kernel compilation: a tiny BA at the working
+    size ``(W, H)``) on a background thread; best effort (a failure is logged, the first GPU
+    stage then pays the cost itself). :meth:`start` runs it once, :meth:`join` waits for what
+    is left of it as the ``warm_up`` stage."""
 
-    def run() -> None:
+    def __init__(self, device, settings: Settings, size: tuple[int, int]) -> None:
+        self._args = (device, settings.ba, *size)
+        self._thread = None
+        self._joined = False
+
+    def _run(self) -> None:
         from .mapping.ba import warm_up
 
         try:
-            log.debug("GPU warm-up took %.1f s", warm_up(device, settings.ba, *size))
+            log.debug("GPU warm-up took %.1f s", warm_up(*self._args))
         except Exception as e:  # noqa: BLE001 - never fatal
             log.debug("GPU warm-up failed (%s)", e)
 
-    t = threading.Thread(target=run, name="colmap-vggtgs-warm-up", daemon=True)
-    t.start()
-    return t
+    def start(self) -> None:
+        import threading
+
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="colmap-vggtgs-warm-up", daemon=True)
+            self._thread.start()
+
+    def join(self, timer: _Timer) -> None:
+        if self._thread is not None and not self._joined:
+            with timer.stage("warm_up"):
+                self._thread.join()
+            self._joined = True
 
 
 def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: Path, resume: bool,
@@ -329,8 +335,6 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
     Gaussians and depth stay in ``OUT/submaps/NNN`` until a later stage reads them.
     ``prefetch`` (an ``AlignmentPrefetch``) is told every window's images and outcome;
     ``on_first_wait`` is called once, when this thread first waits for a prior."""
-    from concurrent.futures import ThreadPoolExecutor
-
     from . import distributed
     from .frontend import make_frontend
     from .mapping.store import load_submap
@@ -398,10 +402,6 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
     queue: deque = deque()
     upcoming = iter(todo)
     ahead = 1
-    # a window's images are decoded on threads (OpenCV leaves the interpreter lock free); a
-    # video decodes one frame at a time
-    sequential = getattr(source, "kind", "video") == "video"
-    loader = None if sequential else ThreadPoolExecutor(4, thread_name_prefix="window-images")
 
     def fill() -> None:
         while len(queue) < ahead:
@@ -410,8 +410,7 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
                 return
             wframes = [frames[i] for i in windows[wi]]
             with timer.stage("load_images"):
-                images = np.stack(list(loader.map(source.load, wframes)) if loader is not None
-                                  else [source.load(f) for f in wframes])
+                images = source.load_many(wframes)
             if prefetch is not None:
                 prefetch.add_images([f.index for f in wframes], images)
             fut = frontend.submit(wframes, images) if ahead > 1 else None
@@ -483,8 +482,6 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
         raise
     finally:
         queue.clear()
-        if loader is not None:
-            loader.shutdown(wait=True)
         if callable(getattr(frontend, "close", None)):
             frontend.close()
         if hasattr(frontend, "busy_seconds") and ahead > 1:

@@ -121,10 +121,17 @@ class FrameSource:
         read on the spot. Call ``.close()`` on the result when done."""
         return _ReadAhead(self, frames, 0 if self.kind == "video" else ahead)
 
-    def load_many(self, frames: Sequence[Frame | int]) -> np.ndarray:
-        """[S, H, W, 3] float32 stack of the given frames."""
-        return np.stack([self.load(f) for f in frames]) if len(frames) else \
-            np.zeros((0, self.size[1], self.size[0], 3), np.float32)
+    def load_many(self, frames: Sequence[Frame | int], threads: int = 4) -> np.ndarray:
+        """[S, H, W, 3] float32 stack of the given frames; image files are decoded on up to
+        ``threads`` threads (OpenCV releases the interpreter lock), video frames one by one."""
+        if not len(frames):
+            return np.zeros((0, self.size[1], self.size[0], 3), np.float32)
+        if self.kind == "video" or threads <= 1 or len(frames) == 1:
+            return np.stack([self.load(f) for f in frames])
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(min(int(threads), len(frames)), thread_name_prefix="colmap-vggtgs-read") as pool:
+            return np.stack(list(pool.map(self.load, frames)))
 
 
 class _ReadAhead:
