@@ -206,10 +206,6 @@ class InProcessExecutor:
         pass
 
 
-# A worker process's state: set once by _init_worker.
-_WORKER: dict[str, Any] = {}
-
-
 def _init_worker(device: str, threads: int, warm_up: Optional[tuple[BASettings, int, int]]) -> None:
     """Initialiser of a :class:`LocalProcessExecutor` worker: threads, logging, GPU warm-up."""
     import torch
@@ -218,19 +214,18 @@ def _init_worker(device: str, threads: int, warm_up: Optional[tuple[BASettings, 
     # log records travel back with each outcome (capture_logs); none goes to this stderr
     logging.getLogger("colmap_vggtgs").addHandler(logging.NullHandler())
     logging.getLogger("colmap_vggtgs").propagate = False
-    _WORKER["warm_up_s"] = 0.0
     if warm_up is not None and device.startswith("cuda"):
         from .mapping.ba import warm_up as run_warm_up
 
         settings, width, height = warm_up
         try:  # the CUDA context, gsplat's extension, the Triton kernels (from the on-disk cache)
-            _WORKER["warm_up_s"] = run_warm_up(device, settings, width, height)
-        except Exception as e:  # noqa: BLE001 - best effort: the first job then pays for it
-            _WORKER["warm_up_error"] = f"{type(e).__name__}: {e}"
+            run_warm_up(device, settings, width, height)
+        except Exception:  # noqa: BLE001 - best effort: the first job pays for it (or reports the error)
+            pass
 
 
-def _worker_ready() -> tuple[str, float]:
-    return f"{socket.gethostname()}:{os.getpid()}", float(_WORKER.get("warm_up_s", 0.0))
+def _nothing() -> None:
+    """A job that only makes the pool start a worker process."""
 
 
 def _process_job(fn: Callable[..., BAOutcome], job: BAJob) -> BAOutcome:
@@ -275,7 +270,8 @@ class LocalProcessExecutor:
         self._pool = ProcessPoolExecutor(max_workers=self.slots, mp_context=multiprocessing.get_context("spawn"),
                                          initializer=_init_worker, initargs=(self.device, self.threads, warm_up))
         # with "spawn" the pool starts a process per submit while none is idle: all of them now
-        self._ready = [self._pool.submit(_worker_ready) for _ in range(self.slots)]
+        for _ in range(self.slots):
+            self._pool.submit(_nothing)
         self._futures: dict[Any, int] = {}  # Future -> window index
 
     def describe(self) -> str:
