@@ -23,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 import torch
@@ -167,10 +167,17 @@ class Camera:
         z = p[..., 2]
         valid = z > 1e-6
         zs = np.where(valid, z, 1.0)
-        u, v = p[..., 0] / zs, p[..., 1] / zs
-        valid &= u * u + v * v < self.max_radius2()
+        px, py, in_fov = self.project_normalized(p[..., 0] / zs, p[..., 1] / zs)
+        return np.stack([px, py], axis=-1), valid & in_fov
+
+    def project_normalized(self, u: np.ndarray, v: np.ndarray, max_radius2: Optional[float] = None
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pixels (px, py) of normalised undistorted coordinates (u, v) = (x/z, y/z), and the
+        mask of those inside the distortion's monotonic field of view. ``max_radius2``: this
+        camera's :meth:`max_radius2`, when the caller already has it (it solves a polynomial)."""
+        r2_max = self.max_radius2() if max_radius2 is None else max_radius2
         ud, vd = distort_normalized(u, v, self.k1, self.k2, self.k3, self.p1, self.p2)
-        return np.stack([self.fx * ud + self.cx, self.fy * vd + self.cy], axis=-1), valid
+        return self.fx * ud + self.cx, self.fy * vd + self.cy, u * u + v * v < r2_max
 
     def unproject(self, pixels: np.ndarray) -> np.ndarray:
         """Normalised undistorted coordinates [N, 2] (x/z, y/z) of pixels [N, 2]."""

@@ -40,7 +40,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from colmap_vggtgs.camera import Camera, distort_normalized
+from colmap_vggtgs.camera import Camera
 from colmap_vggtgs.config import ExportSettings
 from colmap_vggtgs.errors import ExportError
 from colmap_vggtgs.types import Frame, Gaussians
@@ -162,8 +162,8 @@ def project_frame(points_world: np.ndarray, cam_from_world: np.ndarray, camera: 
     candidate into every keyframe: on full fr1/rpy 95k points x 253 frames); ``max_radius2`` is
     ``camera.max_radius2()``, passed in to pay its polynomial roots once per camera.
 
-    The maths of :meth:`Camera.project`, element for element (the same bits), on columns: every
-    test is one mask over all points and the survivors are gathered once (gathering [M, 3] rows
+    :meth:`Camera.project` (through :meth:`Camera.project_normalized`, the same bits) on columns:
+    every test is one mask over all points and the survivors are gathered once (gathering [M, 3] rows
     twice, as a front test and then the bounds did, cost more than the projection itself).
     """
     T = np.asarray(cam_from_world, dtype=np.float64)
@@ -177,10 +177,8 @@ def project_frame(points_world: np.ndarray, cam_from_world: np.ndarray, camera: 
         keep &= (u >= bounds[0]) & (u <= bounds[1]) & (v >= bounds[2]) & (v <= bounds[3])
     idx = np.flatnonzero(keep)
     u, v, z = u[idx], v[idx], z[idx]
-    r2 = camera.max_radius2() if max_radius2 is None else max_radius2
-    ud, vd = distort_normalized(u, v, camera.k1, camera.k2, camera.k3, camera.p1, camera.p2)
-    px, py = camera.fx * ud + camera.cx, camera.fy * vd + camera.cy
-    ok = (u * u + v * v < r2) & (px >= -0.5) & (px < camera.width - 0.5) & (py >= -0.5) & (py < camera.height - 0.5)
+    px, py, ok = camera.project_normalized(u, v, max_radius2)
+    ok &= (px >= -0.5) & (px < camera.width - 0.5) & (py >= -0.5) & (py < camera.height - 0.5)
     sel = np.flatnonzero(ok)
     return idx[sel], np.stack([px[sel], py[sel]], axis=-1), z[sel]
 
