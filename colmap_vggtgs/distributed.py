@@ -317,10 +317,14 @@ class LocalProcessExecutor:
         for fut in self._futures:
             fut.cancel()
         self._futures.clear()
-        for proc in list(getattr(self._pool, "_processes", {}).values()):  # no public API before 3.14
-            if proc.is_alive():
-                proc.terminate()
+        procs = list((getattr(self._pool, "_processes", None) or {}).values())  # no public API before 3.14
+        for proc in procs:
+            proc.terminate()
         self._pool.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:  # one that ignores SIGTERM (stuck in a driver call) gets SIGKILL
+            proc.join(timeout=5)
+            if proc.exitcode is None:
+                proc.kill()
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)

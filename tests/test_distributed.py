@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -142,6 +143,19 @@ def _sleeping_job(job, progress=None):
     time.sleep(60)
 
 
+def _process_gone(pid: int) -> bool:
+    """Whether the process has exited (reaped, or a zombie waiting to be)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, IndexError):
+        return True
+    return state in ("Z", "X")
+
+
 def _calls(marker_dir: Path, kind: str = "ran") -> list[int]:
     return sorted(int(p.name.split("-")[1]) for p in marker_dir.glob(f"{kind}-*"))
 
@@ -202,9 +216,13 @@ def test_aborting_local_workers_stops_running_jobs_at_once():
     t0 = time.perf_counter()
     ex.abort()
     ex.close()
-    for p in procs:
-        p.join(timeout=10)
-    assert not any(p.is_alive() for p in procs)
+    # by pid, not Process.is_alive: the pool's own thread reaps the workers too, and the thread
+    # that loses that race reads "alive" from os.waitpid's ECHILD
+    pids = [p.pid for p in procs]
+    deadline = time.perf_counter() + 10
+    while not all(_process_gone(pid) for pid in pids) and time.perf_counter() < deadline:
+        time.sleep(0.05)
+    assert all(_process_gone(pid) for pid in pids)
     assert time.perf_counter() - t0 < 10, "abort waited for the running jobs"
     assert ex.pending() == 0
 
