@@ -244,6 +244,35 @@ class PoseGraphSettings:
 
 
 @dataclass
+class GlobalBASettings:
+    """Global keyframe bundle adjustment after the pose graph (not in the paper; the ``default``
+    preset turns it on): SIFT tracks across all keyframes re-anchor the rigid submaps."""
+
+    enabled: bool = False  # off in the paper preset; the default preset turns it on
+    neighbours: int = 10  # match each keyframe with this many following keyframes
+    max_features: int = 4096  # SIFT features per keyframe (at the input resolution)
+    rounds: int = 3  # bundle adjustment rounds (each: adjust, filter, re-triangulate, adjust, filter)
+    loss_scale: float = 1.0  # soft-L1 loss scale (px)
+    max_iterations: int = 100  # Ceres iterations per adjustment
+    function_tolerance: float = 0.0  # ... stop earlier at this relative cost change (0: COLMAP's default, never)
+    filter_max_reprojection_error: float = 4.0  # drop observations beyond this after each adjustment (px)
+    filter_min_tri_angle: float = 1.5  # ... and points seen under a smaller triangulation angle (deg)
+    initial_tolerance: float = 3.0  # first triangulation: COLMAP's track thresholds times this
+    deterministic: bool = True  # seeded RANSAC, single-threaded adjustment: the same result every run
+    min_keyframes: int = 8  # run only with at least this many keyframes
+    min_registered: float = 0.5  # keep the result only if this share of keyframes was adjusted
+    max_reprojection_error: float = 2.0  # ... and the final mean reprojection error is at most this (px)
+
+    def validate(self) -> None:
+        _check(self.neighbours >= 1 and self.max_features >= 100 and self.rounds >= 1,
+               "global_ba.neighbours and rounds must be >= 1, max_features >= 100")
+        _check(self.loss_scale > 0 and self.filter_max_reprojection_error > 0 and self.initial_tolerance >= 1,
+               "global_ba.loss_scale and filter_max_reprojection_error must be > 0, initial_tolerance >= 1")
+        _check(0 < self.min_registered <= 1 and self.min_keyframes >= 3,
+               "global_ba.min_registered must be in (0, 1], min_keyframes >= 3")
+
+
+@dataclass
 class TrackingSettings:
     enabled: bool = True  # estimate every non-keyframe's pose (else interpolate)
     iterations: int = 90  # SE(3) refinement iterations per frame
@@ -299,6 +328,7 @@ class Settings:
     gna: GNASettings = field(default_factory=GNASettings)
     loops: LoopSettings = field(default_factory=LoopSettings)
     pose_graph: PoseGraphSettings = field(default_factory=PoseGraphSettings)
+    global_ba: GlobalBASettings = field(default_factory=GlobalBASettings)
     tracking: TrackingSettings = field(default_factory=TrackingSettings)
     export: ExportSettings = field(default_factory=ExportSettings)
 
@@ -371,6 +401,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         # tracking iteration costs about the same for 8 or 64 frames (the CPU settings keep 8)
         "tracking": {"iterations": 30, "batch_size": 64},
         "export": {"final_calibration_iterations": 60},
+        # fr1/rpy, CPU, the session-8 submaps: keyframe ATE 3.20 -> 2.8 cm, all frames 3.60 -> 3.0 cm
+        "global_ba": {"enabled": True},
     },
     "paper": {},  # the paper's hyper-parameters (the dataclass defaults): 640 px, 550 BA iterations
 }

@@ -141,6 +141,7 @@ def export_run(*, out_dir: Path, input_path: Path, frames: list[Frame], load_ima
     summary["alignment"] = {"sequential": align_report.get("sequential", []),
                             "breaks": align_report.get("breaks", []),
                             "pose_graph": align_report.get("pose_graph", {}),
+                            "global_ba": align_report.get("global_ba", {"ran": False}),
                             # x_world = s R x_submap + t, for each OUT/submaps/NNN (NNN = submap)
                             "world_from_submap": [
                                 {"submap": int(sub.index), "s": float(G.s), "R": np.asarray(G.R).tolist(),

@@ -237,6 +237,10 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         finally:
             prefetch.close()
             timer.timings["alignment_prefetch_task_total"] = prefetch.busy_seconds
+        if settings.global_ba.enabled:
+            runfolder.update_state(out_dir, stage="global_ba")
+            with timer.stage("global_ba"):
+                world_from_submap = _global_ba(submaps, world_from_submap, source, settings, align_report)
 
         # 5. every-frame poses ------------------------------------------------------------------
         runfolder.update_state(out_dir, stage="tracking")
@@ -568,6 +572,20 @@ def _align_submaps(submaps: list[SubmapResult], source, settings: Settings, devi
         return cache["f"]
 
     return align_sequence(submaps, source, settings, device, frontend_factory=factory, prefetch=prefetch)
+
+
+def _global_ba(submaps, world_from_submap, source, settings: Settings, align_report: dict):
+    """world_from_submap re-anchored on a global keyframe bundle adjustment (align.global_ba);
+    its report goes into ``align_report["global_ba"]``."""
+    from .align.global_ba import refine_submap_transforms
+    from .camera_fit import consensus_camera
+
+    good = [s.camera for s in submaps if s.status == "ok"] or [s.camera for s in submaps]
+    log.info("global keyframe bundle adjustment (global_ba.enabled; SIFT tracks over the keyframes)")
+    world, report = refine_submap_transforms(submaps, world_from_submap, source, consensus_camera(good),
+                                             settings.global_ba)
+    align_report["global_ba"] = report
+    return world
 
 
 def _all_frame_poses(frames, source, submaps, world_from_submap, settings: Settings, device, progress: bool):

@@ -1,0 +1,313 @@
+"""Global keyframe bundle adjustment: feature tracks across all keyframes refine the submap
+transforms ``world_from_submap`` after the pose graph.
+
+The pose graph sees each pair of consecutive submaps through one shared keyframe (plus the
+verified loops), so every link carries that frame's error and the chain drifts like a random
+walk. Feature tracks see every keyframe that observes a scene point, across submaps. This
+stage extracts SIFT features on the keyframes (pycolmap, at the input resolution), matches
+each keyframe with its next ``neighbours`` keyframes, triangulates the matches with the
+pose-graph poses and the run's calibration, and bundle-adjusts the keyframe poses and points
+(calibration fixed: the Gaussian BA estimated it; a robust loss; COLMAP's filtering and
+re-triangulation between rounds).
+
+As in the pose graph, only the G_i change: each submap stays rigid (its Gaussians, local poses
+and calibration are unchanged) and its new G_i is the similarity that best maps its local
+keyframe poses onto the adjusted ones (rotation from the camera orientations, scale and
+translation from the camera centres). The adjusted trajectory is first brought back onto the
+pose graph's world by the same kind of fit over all keyframes, so the world frame does not
+move. Best effort: when any step fails, or too few keyframes take part, the pose graph's
+transforms are kept and the report says why.
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+import numpy as np
+
+from ..camera import Camera
+from ..config import GlobalBASettings
+from ..geometry import Sim3, se3_inverse
+from ..types import SubmapResult
+
+log = logging.getLogger(__name__)
+
+
+def fit_similarity(local_cam_from_world: np.ndarray, target_cam_from_world: np.ndarray) -> Optional[Sim3]:
+    """``G`` with ``G.transform_cam_from_world(local) ~ target`` for [K, 4, 4] pose pairs.
+
+    The rotation is the chordal mean of the orientation differences (well determined even when
+    the camera centres span a few centimetres, as in a rotation-dominated submap, where a fit
+    on centres alone is not); scale and translation are the least-squares fit of the centres
+    given that rotation. None with fewer than 3 pairs or a non-positive scale.
+    """
+    L = np.asarray(local_cam_from_world, np.float64)
+    T = np.asarray(target_cam_from_world, np.float64)
+    if len(L) < 3 or L.shape != T.shape:
+        return None
+    Rwc_l = np.transpose(L[:, :3, :3], (0, 2, 1))
+    Rwc_t = np.transpose(T[:, :3, :3], (0, 2, 1))
+    U, _, Vt = np.linalg.svd(np.einsum("nij,nkj->ik", Rwc_t, Rwc_l))
+    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    c_l = se3_inverse(L)[:, :3, 3]
+    c_t = se3_inverse(T)[:, :3, 3]
+    a = c_l @ R.T
+    da, dc = a - a.mean(0), c_t - c_t.mean(0)
+    denom = float((da ** 2).sum())
+    if denom <= 0:
+        return None
+    s = float((da * dc).sum() / denom)
+    if not np.isfinite(s) or s <= 0:
+        return None
+    return Sim3(s, R, c_t.mean(0) - s * a.mean(0))
+
+
+def keyframe_world_poses(submaps: Sequence[SubmapResult], world_from_submap: Sequence[Sim3]) -> dict[int, np.ndarray]:
+    """World ``cam_from_world`` of each keyframe, from the first submap that holds it."""
+    out: dict[int, np.ndarray] = {}
+    for sm, G in zip(submaps, world_from_submap):
+        for fi, T in zip(sm.frame_indices, G.transform_cam_from_world(np.asarray(sm.cam_from_world, np.float64))):
+            out.setdefault(int(fi), T)
+    return out
+
+
+def refine_submap_transforms(submaps: Sequence[SubmapResult], world_from_submap: Sequence[Sim3], source,
+                             camera: Camera, settings: GlobalBASettings, *,
+                             threads: Optional[int] = None) -> tuple[list[Sim3], dict[str, Any]]:
+    """New ``world_from_submap`` from a global bundle adjustment of the keyframes.
+
+    ``source``: has ``load_original(frame_index) -> uint8 RGB [H, W, 3]`` and
+    ``original_size`` (W, H); ``camera``: the run's shared camera (any resolution of the
+    input's aspect ratio, OpenCV convention); it is scaled to the input resolution.
+    Returns the transforms (the input ones when the stage is off or fails) and a report dict.
+    """
+    world = list(world_from_submap)
+    report: dict[str, Any] = {"ran": False}
+    if not settings.enabled:
+        report["message"] = "off (global_ba.enabled)"
+        return world, report
+    kf = keyframe_world_poses(submaps, world)
+    if len(submaps) < 2 or len(kf) < settings.min_keyframes:
+        report["message"] = f"skipped: {len(submaps)} submaps, {len(kf)} keyframes (need 2 and {settings.min_keyframes})"
+        log.info("global BA %s", report["message"])
+        return world, report
+    t0 = time.perf_counter()
+    try:
+        with tempfile.TemporaryDirectory(prefix="colmap_vggtgs_gba_") as tmp:
+            adjusted, stats = _adjust(kf, source, camera, settings, Path(tmp), threads)
+    except Exception as e:  # noqa: BLE001 - best effort: the pose graph's result stands
+        report["message"] = f"failed ({type(e).__name__}: {e}); keeping the pose graph's transforms"
+        log.warning("global BA %s", report["message"])
+        return world, report
+    report.update(stats)
+    report["seconds"] = round(time.perf_counter() - t0, 2)
+    common = sorted(set(adjusted) & set(kf))
+    if len(common) < max(settings.min_keyframes, int(np.ceil(settings.min_registered * len(kf)))):
+        report["message"] = (f"kept the pose graph's transforms: {len(common)} of {len(kf)} keyframes adjusted "
+                             f"(need {settings.min_registered:.0%})")
+        log.warning("global BA %s", report["message"])
+        return world, report
+    if stats["reprojection_error"] > settings.max_reprojection_error:
+        report["message"] = (f"kept the pose graph's transforms: mean reprojection error "
+                             f"{stats['reprojection_error']:.2f} px > {settings.max_reprojection_error} px")
+        log.warning("global BA %s", report["message"])
+        return world, report
+    # the adjusted keyframes, back onto the pose graph's world (BA fixes its own gauge)
+    gauge = fit_similarity(np.stack([adjusted[i] for i in common]), np.stack([kf[i] for i in common]))
+    if gauge is None:
+        report["message"] = "kept the pose graph's transforms: the adjusted trajectory is degenerate"
+        log.warning("global BA %s", report["message"])
+        return world, report
+    adjusted = {i: gauge.transform_cam_from_world(T[None])[0] for i, T in adjusted.items()}
+    new, moved = [], []
+    for sm, G in zip(submaps, world):
+        idx = [k for k, fi in enumerate(sm.frame_indices) if int(fi) in adjusted]
+        fit = None
+        if len(idx) >= 3:
+            fit = fit_similarity(np.asarray(sm.cam_from_world, np.float64)[idx],
+                                 np.stack([adjusted[int(sm.frame_indices[k])] for k in idx]))
+        if fit is None:
+            new.append(G)
+            moved.append(None)
+            continue
+        new.append(fit)
+        moved.append(_difference(G, fit, sm))
+    report["ran"] = True
+    report["submaps_refit"] = sum(m is not None for m in moved)
+    report["per_submap"] = [{"submap": int(sm.index), **(m or {"refit": False})} for sm, m in zip(submaps, moved)]
+    report["message"] = (f"{len(common)} keyframes, {stats['points']} points (mean track {stats['mean_track_length']:.1f}), "
+                         f"reprojection error {stats['initial_reprojection_error']:.2f} -> "
+                         f"{stats['reprojection_error']:.2f} px; {report['submaps_refit']} of {len(submaps)} "
+                         f"submaps re-anchored in {report['seconds']:.1f} s "
+                         f"({', '.join(f'{k} {v:.1f}' for k, v in stats['phase_seconds'].items())})")
+    log.info("global BA: %s", report["message"])
+    return new, report
+
+
+def _difference(old: Sim3, new: Sim3, sm: SubmapResult) -> dict[str, Any]:
+    """How far a submap moved: its keyframe centres (mean, world units), rotation, scale."""
+    c = se3_inverse(np.asarray(sm.cam_from_world, np.float64))[:, :3, 3]
+    shift = np.linalg.norm(new.apply(c) - old.apply(c), axis=1).mean()
+    dR = old.R.T @ new.R
+    ang = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1.0, 1.0)))
+    return {"refit": True, "centre_shift": float(shift), "rotation_deg": float(ang), "scale_ratio": float(new.s / old.s)}
+
+
+def _adjust(kf: dict[int, np.ndarray], source, camera: Camera, settings: GlobalBASettings, work: Path,
+            threads: Optional[int]) -> tuple[dict[int, np.ndarray], dict[str, Any]]:
+    """Features, matches, triangulation and bundle adjustment in ``work``; the adjusted
+    ``cam_from_world`` by frame index (registered keyframes only) and statistics."""
+    import os
+
+    import cv2
+    import pycolmap
+
+    from ..frontend.colmap import _quiet_colmap
+
+    nthreads = int(threads or max(1, os.cpu_count() or 1))
+    order = sorted(kf)
+    names = {fi: f"{fi:06d}.png" for fi in order}
+    image_dir = work / "images"
+    image_dir.mkdir()
+
+    def write(fi: int) -> None:
+        rgb = np.ascontiguousarray(source.load_original(fi))
+        if not cv2.imwrite(str(image_dir / names[fi]), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+            raise OSError(f"could not write {image_dir / names[fi]}")
+
+    tic = time.perf_counter()
+    with ThreadPoolExecutor(max_workers=min(8, nthreads)) as pool:
+        list(pool.map(write, order))
+    seconds = {"images": time.perf_counter() - tic}
+    W, H = (int(v) for v in source.original_size)
+    model, params = camera.scaled(W, H).to_colmap("FULL_OPENCV")
+    db_path = work / "database.db"
+    stats: dict[str, Any] = {}
+    with _quiet_colmap(pycolmap):
+        _register_images(pycolmap, db_path, [names[fi] for fi in order], model, W, H, params)
+        reader = pycolmap.ImageReaderOptions()
+        reader.existing_camera_id = 1
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.num_threads = nthreads
+        extraction.sift.max_num_features = int(settings.max_features)
+        pycolmap.extract_features(db_path, image_dir, image_names=[names[fi] for fi in order],
+                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                                  extraction_options=extraction, device=pycolmap.Device.cpu)
+        seconds["features"] = time.perf_counter() - tic - sum(seconds.values())
+        pairs = [(names[order[a]], names[order[b]]) for a in range(len(order))
+                 for b in range(a + 1, min(len(order), a + 1 + settings.neighbours))]
+        (work / "pairs.txt").write_text("".join(f"{a} {b}\n" for a, b in pairs))
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.num_threads = nthreads
+        verification = pycolmap.TwoViewGeometryOptions()
+        verification.ransac.random_seed = 0  # COLMAP's default (-1) is a new seed every run
+        pycolmap.match_image_pairs(db_path, matching_options=matching,
+                                   pairing_options=pycolmap.ImportedPairingOptions(match_list_path=str(work / "pairs.txt")),
+                                   verification_options=verification, device=pycolmap.Device.cpu)
+        seconds["matching"] = time.perf_counter() - tic - sum(seconds.values())
+        db = pycolmap.Database.open(str(db_path))
+        try:
+            cameras, images = db.read_all_cameras(), db.read_all_images()
+        finally:
+            db.close()
+        rec = pycolmap.Reconstruction()
+        for c in cameras:
+            rec.add_camera_with_trivial_rig(pycolmap.Camera(model=model, width=W, height=H, params=list(params),
+                                                            camera_id=c.camera_id))
+        by_name = {n: fi for fi, n in names.items()}
+        for im in images:
+            fi = by_name[im.name]
+            rec.add_image_with_trivial_frame(pycolmap.Image(name=im.name, camera_id=im.camera_id, image_id=im.image_id),
+                                             pycolmap.Rigid3d(np.ascontiguousarray(kf[fi][:3, :4])))
+        tri_dir = work / "triangulated"
+        tri_dir.mkdir()
+        rec = pycolmap.triangulate_points(rec, db_path, image_dir, tri_dir, clear_points=True,
+                                          options=_triangulation_options(pycolmap, settings, True, nthreads))
+        if rec.num_points3D() == 0:
+            raise RuntimeError("no point could be triangulated from the keyframe matches")
+        stats["pairs"] = len(pairs)
+        stats["initial_points"] = int(rec.num_points3D())
+        stats["initial_reprojection_error"] = float(rec.compute_mean_reprojection_error())
+        ba = pycolmap.BundleAdjustmentOptions()
+        ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
+        ba.print_summary = False
+        ba.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
+        ba.ceres.loss_function_scale = float(settings.loss_scale)
+        # threads make Ceres' sums, and on a weakly conditioned chain the result, vary run to run
+        ba.ceres.solver_options.num_threads = 1 if settings.deterministic else nthreads
+        # the chain's slow modes (drift along the sequence) converge last: no early stop on the cost
+        ba.ceres.solver_options.function_tolerance = float(settings.function_tolerance)
+        ba.ceres.solver_options.max_num_iterations = int(settings.max_iterations)
+        for r in range(settings.rounds):
+            pycolmap.bundle_adjustment(rec, ba)
+            pycolmap.ObservationManager(rec).filter_all_points3D(settings.filter_max_reprojection_error,
+                                                                 settings.filter_min_tri_angle)
+            # re-triangulate with the adjusted poses: tracks that the first poses broke join up
+            rec = pycolmap.triangulate_points(rec, db_path, image_dir, tri_dir, clear_points=True,
+                                              options=_triangulation_options(pycolmap, settings, False, nthreads))
+            pycolmap.bundle_adjustment(rec, ba)
+            pycolmap.ObservationManager(rec).filter_all_points3D(settings.filter_max_reprojection_error,
+                                                                 settings.filter_min_tri_angle)
+            log.debug("global BA round %d: %d points, reprojection error %.3f px", r + 1, rec.num_points3D(),
+                      rec.compute_mean_reprojection_error())
+        seconds["adjustment"] = time.perf_counter() - tic - sum(seconds.values())
+    stats["phase_seconds"] = {k: round(v, 2) for k, v in seconds.items()}
+    out: dict[int, np.ndarray] = {}
+    for im in rec.images.values():
+        if not im.has_pose:
+            continue
+        T = np.eye(4)
+        T[:3, :4] = im.cam_from_world().matrix()
+        out[by_name[im.name]] = T
+    stats["points"] = int(rec.num_points3D())
+    stats["mean_track_length"] = float(rec.compute_mean_track_length()) if rec.num_points3D() else 0.0
+    stats["reprojection_error"] = float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else float("inf")
+    stats["keyframes_adjusted"] = len(out)
+    return out, stats
+
+
+def _register_images(pycolmap, db_path: Path, names: list[str], model: str, width: int, height: int,
+                     params: Sequence[float]) -> None:
+    """A database holding the camera and the images, ids in ``names`` order: COLMAP's threaded
+    extraction otherwise numbers images as they finish, and the triangulation follows ids."""
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        cam = pycolmap.Camera(model=model, width=width, height=height, params=list(params), camera_id=1)
+        db.write_camera(cam, use_camera_id=True)
+        rig = pycolmap.Rig(rig_id=1)
+        rig.add_ref_sensor(cam.sensor_id)
+        db.write_rig(rig, use_rig_id=True)
+        for k, name in enumerate(names, start=1):
+            image = pycolmap.Image(name=name, camera_id=1, image_id=k)
+            db.write_image(image, use_image_id=True)
+            frame = pycolmap.Frame(frame_id=k, rig_id=1)
+            frame.add_data_id(image.data_id)
+            db.write_frame(frame, use_frame_id=True)
+    finally:
+        db.close()
+
+
+def _triangulation_options(pycolmap, settings: GlobalBASettings, loose: bool, threads: int):
+    """COLMAP's triangulation options; ``loose`` widens the track thresholds for the first
+    pass, where the poses are the pose graph's (a few pixels off), so that tracks are not cut."""
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.num_threads = 1 if settings.deterministic else int(threads)
+    opts.random_seed = opts.mapper.random_seed = opts.triangulation.random_seed = 0
+    # COLMAP skips cameras with a distortion coefficient beyond 1 as bogus; the run's calibration
+    # is the Gaussian BA's (real lenses reach that: TUM fr1's factory k3 is 1.16)
+    opts.max_extra_param = opts.mapper.max_extra_param = opts.triangulation.max_extra_param = 1e3
+    if loose:
+        t = opts.triangulation
+        f = float(settings.initial_tolerance)
+        t.create_max_angle_error *= f
+        t.continue_max_angle_error *= f
+        t.merge_max_reproj_error *= f
+        t.complete_max_reproj_error *= f
+        t.max_transitivity = 3
+        t.complete_max_transitivity = 10
+    return opts

@@ -1,0 +1,115 @@
+"""Global keyframe bundle adjustment (align.global_ba): submap transforms re-anchored on SIFT
+tracks across all keyframes."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from colmap_vggtgs.align.global_ba import fit_similarity, keyframe_world_poses, refine_submap_transforms
+from colmap_vggtgs.config import GlobalBASettings, Settings
+from colmap_vggtgs.eval.trajectory import align_positions
+from colmap_vggtgs.geometry import Sim3, se3_inverse
+
+
+def _sim3(seed: int, scale: float, angle_deg: float, shift: float) -> Sim3:
+    rng = np.random.default_rng(seed)
+    axis = rng.normal(size=3)
+    R = Rotation.from_rotvec(np.radians(angle_deg) * axis / np.linalg.norm(axis)).as_matrix()
+    return Sim3(scale, R, rng.normal(size=3) * shift)
+
+
+def _rot_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+def test_fit_similarity_recovers_a_known_transform_exactly():
+    rng = np.random.default_rng(3)
+    local = np.tile(np.eye(4), (6, 1, 1))
+    local[:, :3, :3] = Rotation.random(6, random_state=4).as_matrix()
+    local[:, :3, 3] = rng.normal(size=(6, 3)) * 0.05  # centres a few cm apart, as in fr1/rpy
+    G = _sim3(5, 1.7, 40.0, 2.0)
+    fit = fit_similarity(local, G.transform_cam_from_world(local))
+    assert fit is not None
+    assert abs(fit.s - G.s) < 1e-9 and _rot_deg(fit.R.T @ G.R) < 1e-6 and np.allclose(fit.t, G.t, atol=1e-9)
+    assert fit_similarity(local[:2], local[:2]) is None  # too few pairs
+
+
+class _Source:
+    """What the stage needs of a FrameSource: original images and their size."""
+
+    def __init__(self, images: np.ndarray):
+        self.images = (np.clip(images, 0, 1) * 255 + 0.5).astype(np.uint8)
+        self.original_size = (self.images.shape[2], self.images.shape[1])
+
+    def load_original(self, i: int) -> np.ndarray:
+        return self.images[int(i)]
+
+
+@pytest.fixture(scope="module")
+def chain():
+    """Three rigid submaps of a synthetic orbit (each in its own frame: a known Sim(3) from the
+    world), sharing their boundary keyframes, and a drifted chain of world_from_submap."""
+    from colmap_vggtgs.synthetic import make_sequence
+
+    seq = make_sequence(num_frames=24, width=320, height=240, trajectory="orbit", supersample=1)
+    spans = [range(0, 9), range(8, 17), range(16, 24)]
+    truth = [Sim3(), _sim3(1, 0.6, 25.0, 1.0), _sim3(2, 1.5, -30.0, 1.0)]
+    submaps = []
+    for k, (span, G) in enumerate(zip(spans, truth)):
+        fi = np.array(list(span))
+        local = G.inverse().transform_cam_from_world(seq.cam_from_world[fi])  # cam_from_submap
+        submaps.append(SimpleNamespace(index=k, frame_indices=fi, cam_from_world=local, camera=seq.camera,
+                                       status="ok"))
+    # drift as a chain accumulates it: the later submaps scaled, turned and shifted in the world
+    drift = [Sim3(), _sim3(7, 1.06, 2.0, 0.05), _sim3(8, 0.93, -3.0, 0.08)]
+    drifted = [D @ G for D, G in zip(drift, truth)]
+    return seq, submaps, truth, drifted
+
+
+def _keyframe_ate(seq, submaps, world) -> float:
+    kf = keyframe_world_poses(submaps, world)
+    idx = sorted(kf)
+    c = se3_inverse(np.stack([kf[i] for i in idx]))[:, :3, 3]
+    g = se3_inverse(seq.cam_from_world[idx])[:, :3, 3]
+    S = align_positions(c, g)
+    return float(np.sqrt((np.linalg.norm(S.apply(c) - g, axis=1) ** 2).mean()))
+
+
+@pytest.mark.slow
+def test_global_ba_undoes_chain_drift(chain):
+    seq, submaps, truth, drifted = chain
+    settings = Settings.from_preset("default").global_ba
+    assert settings.enabled
+    world, report = refine_submap_transforms(submaps, drifted, _Source(seq.images), seq.camera, settings, threads=2)
+    assert report["ran"], report
+    assert report["keyframes_adjusted"] == 24 and report["points"] > 500
+    assert report["reprojection_error"] < 1.0
+    extent = np.ptp(se3_inverse(seq.cam_from_world)[:, :3, 3], axis=0).max()
+    before, after = _keyframe_ate(seq, submaps, drifted), _keyframe_ate(seq, submaps, world)
+    assert before > 0.01 * extent  # the drift is there to undo
+    assert after < 0.1 * before and after < 0.003 * extent, (before, after, extent)
+    # the relative transforms between submaps are the true ones
+    for a, b in ((0, 1), (1, 2)):
+        est, gt = world[a].inverse() @ world[b], truth[a].inverse() @ truth[b]
+        assert _rot_deg(est.R.T @ gt.R) < 0.2
+        assert abs(est.s / gt.s - 1) < 0.03
+    # the world frame stays the pose graph's: submap 0 barely moves
+    assert _rot_deg(world[0].R.T @ drifted[0].R) < 2.0 and abs(world[0].s / drifted[0].s - 1) < 0.05
+
+
+def test_global_ba_off_or_failing_keeps_the_pose_graph(chain):
+    seq, submaps, _, drifted = chain
+    world, report = refine_submap_transforms(submaps, drifted, _Source(seq.images), seq.camera, GlobalBASettings())
+    assert world == drifted and not report["ran"] and "off" in report["message"]
+
+    class Broken(_Source):
+        def load_original(self, i):
+            raise OSError("unreadable frame")
+
+    world, report = refine_submap_transforms(submaps, drifted, Broken(seq.images), seq.camera,
+                                             GlobalBASettings(enabled=True), threads=1)
+    assert world == drifted and not report["ran"] and "unreadable frame" in report["message"]
