@@ -245,10 +245,10 @@ class PoseGraphSettings:
 
 @dataclass
 class GlobalBASettings:
-    """Global keyframe bundle adjustment after the pose graph (not in the paper; the ``default``
-    preset turns it on): SIFT tracks across all keyframes re-anchor the rigid submaps."""
+    """Global keyframe bundle adjustment after the pose graph (not in the paper): SIFT tracks
+    across all keyframes re-anchor the rigid submaps. CPU runs turn it on (pipeline.CPU_AUTO)."""
 
-    enabled: bool = False  # off in the paper preset; the default preset turns it on
+    enabled: bool = False  # on CUDA off by default: its single-threaded adjustment is not yet measured there
     neighbours: int = 10  # match each keyframe with this many following keyframes
     max_features: int = 4096  # SIFT features per keyframe (at the input resolution)
     rounds: int = 3  # bundle adjustment rounds (each: adjust, filter, re-triangulate, adjust, filter)
@@ -401,8 +401,6 @@ PRESETS: dict[str, dict[str, Any]] = {
         # tracking iteration costs about the same for 8 or 64 frames (the CPU settings keep 8)
         "tracking": {"iterations": 30, "batch_size": 64},
         "export": {"final_calibration_iterations": 60},
-        # fr1/rpy, CPU, the session-8 submaps: keyframe ATE 3.20 -> 2.8 cm, all frames 3.60 -> 3.0 cm
-        "global_ba": {"enabled": True},
     },
     "paper": {},  # the paper's hyper-parameters (the dataclass defaults): 640 px, 550 BA iterations
 }

@@ -82,7 +82,9 @@ def _keyframe_ate(seq, submaps, world) -> float:
 @pytest.mark.slow
 def test_global_ba_undoes_chain_drift(chain):
     seq, submaps, truth, drifted = chain
-    settings = Settings.from_preset("default").global_ba
+    from colmap_vggtgs.pipeline import CPU_AUTO
+
+    settings = Settings().merged({"global_ba": CPU_AUTO["global_ba"]}).global_ba  # what a CPU run uses
     assert settings.enabled
     world, report = refine_submap_transforms(submaps, drifted, _Source(seq.images), seq.camera, settings, threads=2)
     assert report["ran"], report
