@@ -246,9 +246,10 @@ class PoseGraphSettings:
 @dataclass
 class GlobalBASettings:
     """Global keyframe bundle adjustment after the pose graph (not in the paper): SIFT tracks
-    across all keyframes re-anchor the rigid submaps. CPU runs turn it on (pipeline.CPU_AUTO)."""
+    across all keyframes re-anchor the rigid submaps. Opt-in: on fr1/rpy its effect on the ATE
+    ranged from -13 % to +18 % with the order of the same work (README, known limits)."""
 
-    enabled: bool = False  # on CUDA off by default: its single-threaded adjustment is not yet measured there
+    enabled: bool = False  # opt-in (--set global_ba.enabled=true)
     neighbours: int = 10  # match each keyframe with this many following keyframes
     max_features: int = 4096  # SIFT features per keyframe (at the input resolution)
     rounds: int = 3  # bundle adjustment rounds (each: adjust, filter, re-triangulate, adjust, filter)

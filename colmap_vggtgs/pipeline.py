@@ -77,10 +77,7 @@ def resolve_device(name: str):
 # default preset's budgets, which were sized for the 2-core CPU first and then measured best
 # on the GPU too, with the CPU's tracking batch (the CPU renders frame after frame: a bigger
 # batch saves it nothing).
-CPU_AUTO = {**PRESETS["default"], "tracking": {**PRESETS["default"]["tracking"], "batch_size": 8},
-            # fr1/rpy, the session-8 CPU submaps: keyframe ATE 3.20 -> 2.8-3.0 cm for 2.5-3.5 min on
-            # 2 cores, about a tenth of such a run (on a GPU run it would be a large share: opt-in there)
-            "global_ba": {"enabled": True}}
+CPU_AUTO = {**PRESETS["default"], "tracking": {**PRESETS["default"]["tracking"], "batch_size": 8}}
 
 
 def adapt_settings_for_cpu(settings: Settings, user_keys: set[tuple[str, str]]) -> Settings:

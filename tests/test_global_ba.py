@@ -82,10 +82,7 @@ def _keyframe_ate(seq, submaps, world) -> float:
 @pytest.mark.slow
 def test_global_ba_undoes_chain_drift(chain):
     seq, submaps, truth, drifted = chain
-    from colmap_vggtgs.pipeline import CPU_AUTO
-
-    settings = Settings().merged({"global_ba": CPU_AUTO["global_ba"]}).global_ba  # what a CPU run uses
-    assert settings.enabled
+    settings = Settings().merged({"global_ba": {"enabled": True}}).global_ba
     world, report = refine_submap_transforms(submaps, drifted, _Source(seq.images), seq.camera, settings, threads=2)
     assert report["ran"], report
     assert report["keyframes_adjusted"] == 24 and report["points"] > 500
