@@ -80,10 +80,12 @@ def _keyframe_ate(seq, submaps, world) -> float:
 
 
 @pytest.mark.slow
-def test_global_ba_undoes_chain_drift(chain):
+def test_global_ba_undoes_chain_drift(chain, capfd):
     seq, submaps, truth, drifted = chain
     settings = Settings().merged({"global_ba": {"enabled": True}}).global_ba
     world, report = refine_submap_transforms(submaps, drifted, _Source(seq.images), seq.camera, settings, threads=2)
+    err = capfd.readouterr().err  # COLMAP's INFO lines (hundreds) stay off the console
+    assert "Triangulating image" not in err and "bundle adjustment" not in err.lower(), err[:500]
     assert report["ran"], report
     assert report["keyframes_adjusted"] == 24 and report["points"] > 500
     assert report["reprojection_error"] < 1.0

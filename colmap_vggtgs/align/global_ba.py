@@ -22,9 +22,13 @@ transforms are kept and the report says why.
 from __future__ import annotations
 
 import logging
+import os
+import re
+import sys
 import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
@@ -162,8 +166,6 @@ def _adjust(kf: dict[int, np.ndarray], source, camera: Camera, settings: GlobalB
             threads: Optional[int]) -> tuple[dict[int, np.ndarray], dict[str, Any]]:
     """Features, matches, triangulation and bundle adjustment in ``work``; the adjusted
     ``cam_from_world`` by frame index (registered keyframes only) and statistics."""
-    import os
-
     import cv2
     import pycolmap
 
@@ -188,7 +190,7 @@ def _adjust(kf: dict[int, np.ndarray], source, camera: Camera, settings: GlobalB
     model, params = camera.scaled(W, H).to_colmap("FULL_OPENCV")
     db_path = work / "database.db"
     stats: dict[str, Any] = {}
-    with _quiet_colmap(pycolmap):
+    with _quiet_colmap(pycolmap), _colmap_output_to(work / "colmap.log"):
         _register_images(pycolmap, db_path, [names[fi] for fi in order], model, W, H, params)
         reader = pycolmap.ImageReaderOptions()
         reader.existing_camera_id = 1
@@ -269,6 +271,40 @@ def _adjust(kf: dict[int, np.ndarray], source, camera: Camera, settings: GlobalB
     stats["reprojection_error"] = float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else float("inf")
     stats["keyframes_adjusted"] = len(out)
     return out, stats
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+_GLOG_LINE = re.compile(r"^[IWEF]\d{8} ")
+
+
+@contextmanager
+def _colmap_output_to(path: Path):
+    """Send this process's stderr (file descriptor 2) to ``path`` while COLMAP works.
+
+    The point triangulator and bundle adjuster print their INFO lines through a glog that
+    ``pycolmap.logging.minloglevel`` does not reach (pycolmap 4.2: some 1500 lines on fr1/rpy).
+    Afterwards COLMAP's errors go to the log, and anything else written meanwhile (a Python
+    warning) is written to stderr again.
+    """
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(path, "wb") as f:
+            os.dup2(f.fileno(), 2)
+        yield
+    finally:
+        sys.stderr.flush()
+        os.dup2(saved, 2)
+        os.close(saved)
+        try:
+            lines = [_ANSI.sub("", ln) for ln in Path(path).read_text(errors="replace").splitlines()]
+        except OSError:
+            lines = []
+        for ln in [ln for ln in lines if ln.startswith(("E", "F")) and _GLOG_LINE.match(ln)][:5]:
+            log.warning("COLMAP: %s", ln.split("] ", 1)[-1])
+        other = [ln for ln in lines if ln.strip() and not _GLOG_LINE.match(ln)]
+        if other:
+            sys.stderr.write("\n".join(other) + "\n")
 
 
 def _register_images(pycolmap, db_path: Path, names: list[str], model: str, width: int, height: int,
