@@ -36,7 +36,7 @@ import numpy as np
 
 from colmap_vggtgs.camera import CALIB_NAMES, Camera
 from colmap_vggtgs.errors import EvaluationError
-from colmap_vggtgs.geometry import rotation_angle_deg
+from colmap_vggtgs.geometry import rotation_angle_deg, rotation_between
 
 from .atomic import atomic_write_json
 from .colmap_model import colmap_camera_to_ours
@@ -100,8 +100,7 @@ def pose_agreement(est: dict[str, np.ndarray], ref: dict[str, np.ndarray]) -> di
     rot_sim3 = rotation_angle_deg(np.swapaxes(Rr, 1, 2) @ (S.R @ Re))
     # The centres fix the alignment's rotation poorly on short or straight paths; the rotation
     # error proper uses the best rotation between the two sets of orientations (chordal mean).
-    U, _, Vt = np.linalg.svd((Rr @ np.swapaxes(Re, 1, 2)).sum(0))
-    Ra = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    Ra = rotation_between(Rr, Re)
     rot = rotation_angle_deg(np.swapaxes(Rr, 1, 2) @ (Ra @ Re))
     out.update(ate_rmse=float(np.sqrt((err ** 2).mean())),
                ate_relative=float(np.sqrt((err ** 2).mean()) / spread) if spread > 0 else None,

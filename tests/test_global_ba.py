@@ -23,7 +23,9 @@ def _sim3(seed: int, scale: float, angle_deg: float, shift: float) -> Sim3:
 
 
 def _rot_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+    from colmap_vggtgs.eval.trajectory import _rotation_angle_deg  # atan2 form: exact near 0
+
+    return float(_rotation_angle_deg(R))
 
 
 def test_fit_similarity_recovers_a_known_transform_exactly():

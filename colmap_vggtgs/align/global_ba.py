@@ -36,7 +36,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..config import GlobalBASettings
-from ..geometry import Sim3, se3_inverse
+from ..geometry import Sim3, rotation_angle_deg, rotation_between, se3_inverse
 from ..types import SubmapResult
 
 log = logging.getLogger(__name__)
@@ -56,8 +56,7 @@ def fit_similarity(local_cam_from_world: np.ndarray, target_cam_from_world: np.n
         return None
     Rwc_l = np.transpose(L[:, :3, :3], (0, 2, 1))
     Rwc_t = np.transpose(T[:, :3, :3], (0, 2, 1))
-    U, _, Vt = np.linalg.svd(np.einsum("nij,nkj->ik", Rwc_t, Rwc_l))
-    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    R = rotation_between(Rwc_t, Rwc_l)
     c_l = se3_inverse(L)[:, :3, 3]
     c_t = se3_inverse(T)[:, :3, 3]
     a = c_l @ R.T
@@ -157,9 +156,8 @@ def _difference(old: Sim3, new: Sim3, sm: SubmapResult) -> dict[str, Any]:
     """How far a submap moved: its keyframe centres (mean, world units), rotation, scale."""
     c = se3_inverse(np.asarray(sm.cam_from_world, np.float64))[:, :3, 3]
     shift = np.linalg.norm(new.apply(c) - old.apply(c), axis=1).mean()
-    dR = old.R.T @ new.R
-    ang = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1.0, 1.0)))
-    return {"refit": True, "centre_shift": float(shift), "rotation_deg": float(ang), "scale_ratio": float(new.s / old.s)}
+    return {"refit": True, "centre_shift": float(shift), "rotation_deg": float(rotation_angle_deg(old.R.T @ new.R)),
+            "scale_ratio": float(new.s / old.s)}
 
 
 def _adjust(kf: dict[int, np.ndarray], source, camera: Camera, settings: GlobalBASettings, work: Path,

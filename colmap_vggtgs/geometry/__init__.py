@@ -16,10 +16,12 @@ from .lie import (
     rotmat_to_quat_wxyz,
     make_pose,
     rotation_angle_deg,
+    rotation_between,
 )
 from .sim3 import Sim3, umeyama
 
 __all__ = [
     "se3_exp", "se3_inverse", "skew", "so3_exp", "so3_log", "quat_wxyz_to_rotmat",
-    "rotmat_to_quat_wxyz", "make_pose", "rotation_angle_deg", "Sim3", "umeyama",
+    "rotmat_to_quat_wxyz", "make_pose", "rotation_angle_deg", "rotation_between", "Sim3",
+    "umeyama",
 ]

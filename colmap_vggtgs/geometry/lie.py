@@ -125,6 +125,14 @@ def make_pose(R, t) -> np.ndarray:
     return T
 
 
+def rotation_between(targets, sources) -> np.ndarray:
+    """The rotation R [3, 3] nearest to ``targets[i] ~ R @ sources[i]`` over [N, 3, 3] pairs
+    (chordal mean of ``targets[i] sources[i]^T``, projected onto SO(3) by SVD)."""
+    M = (np.asarray(targets, np.float64) @ np.swapaxes(np.asarray(sources, np.float64), -1, -2)).sum(0)
+    U, _, Vt = np.linalg.svd(M)
+    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+
+
 def rotation_angle_deg(R) -> float | np.ndarray:
     """Rotation angle(s) of [..., 3, 3] matrices in degrees."""
     R = np.asarray(R)
