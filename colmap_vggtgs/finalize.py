@@ -29,10 +29,16 @@ def frame_submap_assignment(frames: Sequence[Frame], submaps: Sequence[SubmapRes
     return np.array([submap_for_frame(i, submaps) for i in range(len(frames))], dtype=np.int64)
 
 
+def shared_camera(submaps: Sequence[SubmapResult]) -> Camera:
+    """The sequence's shared camera at the working resolution: the consensus of the submaps'
+    refined calibrations (of the successful ones, if any)."""
+    good = [s.camera for s in submaps if s.status == "ok"] or [s.camera for s in submaps]
+    return consensus_camera(good)
+
+
 def export_camera(submaps: Sequence[SubmapResult], model: str) -> tuple[Camera, float]:
     """The sequence's shared camera at the working resolution, fit to the COLMAP model."""
-    good = [s.camera for s in submaps if s.status == "ok"] or [s.camera for s in submaps]
-    cam = consensus_camera(good)
+    cam = shared_camera(submaps)
     if model == "OPENCV":
         return refit_camera(cam, ("k3",))
     return cam, 0.0

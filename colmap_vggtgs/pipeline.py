@@ -578,11 +578,10 @@ def _global_ba(submaps, world_from_submap, source, settings: Settings, align_rep
     """world_from_submap re-anchored on a global keyframe bundle adjustment (align.global_ba);
     its report goes into ``align_report["global_ba"]``."""
     from .align.global_ba import refine_submap_transforms
-    from .camera_fit import consensus_camera
+    from .finalize import shared_camera
 
-    good = [s.camera for s in submaps if s.status == "ok"] or [s.camera for s in submaps]
     log.info("global keyframe bundle adjustment (global_ba.enabled; SIFT tracks over the keyframes)")
-    world, report = refine_submap_transforms(submaps, world_from_submap, source, consensus_camera(good),
+    world, report = refine_submap_transforms(submaps, world_from_submap, source, shared_camera(submaps),
                                              settings.global_ba)
     align_report["global_ba"] = report
     return world
@@ -590,13 +589,11 @@ def _global_ba(submaps, world_from_submap, source, settings: Settings, align_rep
 
 def _all_frame_poses(frames, source, submaps, world_from_submap, settings: Settings, device, progress: bool):
     """cam_from_world [N, 4, 4] for every frame, plus keyframe poses (each keyframe once)."""
-    kf_pose: dict[int, np.ndarray] = {}
-    for res, G in zip(submaps, world_from_submap):
-        T = G.transform_cam_from_world(res.cam_from_world)
-        for fi, pose in zip(res.frame_indices, T):
-            kf_pose.setdefault(int(fi), pose)  # the overlap keyframe keeps its earlier submap's pose
+    from .tracking import keyframe_poses_from_submaps, track_frames
+
+    # the overlap keyframe keeps its earlier submap's pose
+    kf_pose = keyframe_poses_from_submaps(submaps, world_from_submap, earlier=True)
     kf_indices = sorted(kf_pose)
-    from .tracking import track_frames
 
     with _progress(progress, len(frames) - len(kf_indices), "tracking") as bar:
         cam_from_world = track_frames(frames, source.load, kf_pose, submaps, world_from_submap,

@@ -35,18 +35,20 @@ from .types import Frame, Gaussians, SubmapResult
 log = logging.getLogger(__name__)
 
 
-def keyframe_poses_from_submaps(submaps: Sequence[SubmapResult],
-                                world_from_submap: Sequence[Sim3]) -> dict[int, np.ndarray]:
+def keyframe_poses_from_submaps(submaps: Sequence[SubmapResult], world_from_submap: Sequence[Sim3],
+                                earlier: bool = False) -> dict[int, np.ndarray]:
     """World ``cam_from_world`` [4, 4] of every keyframe (by input frame index).
 
     A keyframe in two submaps (the overlap keyframe) takes its pose from the later one, the
-    submap whose first keyframe is the latest at or before it (the rule tracking uses too).
+    submap whose first keyframe is the latest at or before it (the rule tracking uses too);
+    with ``earlier``, from the earlier one (the trajectory files and the global BA).
     """
     out: dict[int, np.ndarray] = {}
     for sm, G in zip(submaps, world_from_submap):
         world = G.transform_cam_from_world(np.asarray(sm.cam_from_world, np.float64))
         for fi, T in zip(sm.frame_indices, world):
-            out[int(fi)] = T
+            if not (earlier and int(fi) in out):
+                out[int(fi)] = T
     return out
 
 

@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from colmap_vggtgs.align.global_ba import fit_similarity, keyframe_world_poses, refine_submap_transforms
+from colmap_vggtgs.align.global_ba import fit_similarity, refine_submap_transforms
 from colmap_vggtgs.config import GlobalBASettings, Settings
 from colmap_vggtgs.eval.trajectory import align_positions
 from colmap_vggtgs.geometry import Sim3, se3_inverse
+from colmap_vggtgs.tracking import keyframe_poses_from_submaps
 
 
 def _sim3(seed: int, scale: float, angle_deg: float, shift: float) -> Sim3:
@@ -73,7 +74,7 @@ def chain():
 
 
 def _keyframe_ate(seq, submaps, world) -> float:
-    kf = keyframe_world_poses(submaps, world)
+    kf = keyframe_poses_from_submaps(submaps, world, earlier=True)
     idx = sorted(kf)
     c = se3_inverse(np.stack([kf[i] for i in idx]))[:, :3, 3]
     g = se3_inverse(seq.cam_from_world[idx])[:, :3, 3]

@@ -37,6 +37,7 @@ import numpy as np
 from ..camera import Camera
 from ..config import GlobalBASettings
 from ..geometry import Sim3, rotation_angle_deg, rotation_between, se3_inverse
+from ..tracking import keyframe_poses_from_submaps
 from ..types import SubmapResult
 
 log = logging.getLogger(__name__)
@@ -70,15 +71,6 @@ def fit_similarity(local_cam_from_world: np.ndarray, target_cam_from_world: np.n
     return Sim3(s, R, c_t.mean(0) - s * a.mean(0))
 
 
-def keyframe_world_poses(submaps: Sequence[SubmapResult], world_from_submap: Sequence[Sim3]) -> dict[int, np.ndarray]:
-    """World ``cam_from_world`` of each keyframe, from the first submap that holds it."""
-    out: dict[int, np.ndarray] = {}
-    for sm, G in zip(submaps, world_from_submap):
-        for fi, T in zip(sm.frame_indices, G.transform_cam_from_world(np.asarray(sm.cam_from_world, np.float64))):
-            out.setdefault(int(fi), T)
-    return out
-
-
 def refine_submap_transforms(submaps: Sequence[SubmapResult], world_from_submap: Sequence[Sim3], source,
                              camera: Camera, settings: GlobalBASettings, *,
                              threads: Optional[int] = None) -> tuple[list[Sim3], dict[str, Any]]:
@@ -94,7 +86,7 @@ def refine_submap_transforms(submaps: Sequence[SubmapResult], world_from_submap:
     if not settings.enabled:
         report["message"] = "off (global_ba.enabled)"
         return world, report
-    kf = keyframe_world_poses(submaps, world)
+    kf = keyframe_poses_from_submaps(submaps, world, earlier=True)
     if len(submaps) < 2 or len(kf) < settings.min_keyframes:
         report["message"] = f"skipped: {len(submaps)} submaps, {len(kf)} keyframes (need 2 and {settings.min_keyframes})"
         log.info("global BA %s", report["message"])
@@ -167,8 +159,6 @@ def _adjust(kf: dict[int, np.ndarray], source, camera: Camera, settings: GlobalB
     import cv2
     import pycolmap
 
-    from ..frontend.colmap import _quiet_colmap
-
     nthreads = int(threads or max(1, os.cpu_count() or 1))
     order = sorted(kf)
     names = {fi: f"{fi:06d}.png" for fi in order}
@@ -188,7 +178,7 @@ def _adjust(kf: dict[int, np.ndarray], source, camera: Camera, settings: GlobalB
     model, params = camera.scaled(W, H).to_colmap("FULL_OPENCV")
     db_path = work / "database.db"
     stats: dict[str, Any] = {}
-    with _quiet_colmap(pycolmap), _colmap_output_to(work / "colmap.log"):
+    with _colmap_output_to(work / "colmap.log"):
         _register_images(pycolmap, db_path, [names[fi] for fi in order], model, W, H, params)
         reader = pycolmap.ImageReaderOptions()
         reader.existing_camera_id = 1
@@ -243,16 +233,17 @@ def _adjust(kf: dict[int, np.ndarray], source, camera: Camera, settings: GlobalB
         # the chain's slow modes (drift along the sequence) converge last: no early stop on the cost
         ba.ceres.solver_options.function_tolerance = float(settings.function_tolerance)
         ba.ceres.solver_options.max_num_iterations = int(settings.max_iterations)
-        for r in range(settings.rounds):
+        def adjust_and_filter() -> None:
             pycolmap.bundle_adjustment(rec, ba)
             pycolmap.ObservationManager(rec).filter_all_points3D(settings.filter_max_reprojection_error,
                                                                  settings.filter_min_tri_angle)
+
+        for r in range(settings.rounds):
+            adjust_and_filter()
             # re-triangulate with the adjusted poses: tracks that the first poses broke join up
             rec = pycolmap.triangulate_points(rec, db_path, image_dir, tri_dir, clear_points=True,
                                               options=_triangulation_options(pycolmap, settings, False, nthreads))
-            pycolmap.bundle_adjustment(rec, ba)
-            pycolmap.ObservationManager(rec).filter_all_points3D(settings.filter_max_reprojection_error,
-                                                                 settings.filter_min_tri_angle)
+            adjust_and_filter()
             log.debug("global BA round %d: %d points, reprojection error %.3f px", r + 1, rec.num_points3D(),
                       rec.compute_mean_reprojection_error())
         seconds["adjustment"] = time.perf_counter() - tic - sum(seconds.values())
