@@ -10,11 +10,14 @@ Each field's comment is its documentation.
 from __future__ import annotations
 
 import dataclasses
+import logging
 from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Optional
 
 from .errors import ConfigError
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -307,7 +310,6 @@ class ExportSettings:
     undistorted: bool = True  # write OUT/undistorted for the original 3DGS code
     max_points: int = 100_000  # cap on points3D
     min_point_opacity: float = 0.5
-    final_calibration_iterations: int = 200  # joint calibration over all keyframes
 
     def validate(self) -> None:
         _check(self.camera_model in ("OPENCV", "FULL_OPENCV"),
@@ -401,7 +403,6 @@ PRESETS: dict[str, dict[str, Any]] = {
         # the non-keyframes of a submap (about 40 on fr1/rpy) in one render call: at 320 px a GPU
         # tracking iteration costs about the same for 8 or 64 frames (the CPU settings keep 8)
         "tracking": {"iterations": 30, "batch_size": 64},
-        "export": {"final_calibration_iterations": 60},
     },
     "paper": {},  # the paper's hyper-parameters (the dataclass defaults): 640 px, 550 BA iterations
 }
@@ -443,9 +444,20 @@ def _to_plain(v):
     return v
 
 
+# Settings that no longer exist, each with why: a config file that still names one (an older
+# run's OUT/config.yaml given to --config) loads with a warning instead of failing.
+RETIRED_SETTINGS = {
+    "export.final_calibration_iterations": "it was never used (the export takes the consensus of the "
+                                           "submaps' calibrations)",
+}
+
+
 def _deep_update(d: dict, upd: dict, path: str) -> None:
     for k, v in upd.items():
         key = f"{path}{k}"
+        if key in RETIRED_SETTINGS:
+            log.warning("ignoring the retired setting %s: %s", key, RETIRED_SETTINGS[key])
+            continue
         if k not in d:
             raise ConfigError(f"unknown setting {key!r}")
         if isinstance(d[k], dict):

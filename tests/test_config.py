@@ -44,6 +44,30 @@ def test_invalid_settings_are_rejected_with_the_key(override, match):
         Settings().merged(override)
 
 
+def test_a_retired_setting_in_an_older_config_is_ignored_with_a_warning(tmp_path, caplog):
+    """An older run's OUT/config.yaml names export.final_calibration_iterations, which never did
+    anything and is gone: --config still loads it (a warning says why), and the rest applies."""
+    import logging
+
+    from colmap_vggtgs.config import RETIRED_SETTINGS
+
+    old = Settings.from_preset("default").to_dict()
+    old["export"]["final_calibration_iterations"] = 60
+    old["ba"]["iterations"] = 77
+    p = tmp_path / "config.yaml"
+    import yaml
+
+    p.write_text(yaml.safe_dump(old))
+    with caplog.at_level(logging.WARNING, logger="colmap_vggtgs.config"):
+        s = Settings.from_yaml(p)
+    assert s.ba.iterations == 77 and not hasattr(s.export, "final_calibration_iterations")
+    assert "export.final_calibration_iterations" in RETIRED_SETTINGS
+    assert any("retired setting export.final_calibration_iterations" in r.getMessage() for r in caplog.records)
+    # a misspelt setting is still an error
+    with pytest.raises(ConfigError, match="unknown setting 'export.final_calibration_iteration'"):
+        Settings().merged({"export": {"final_calibration_iteration": 3}})
+
+
 def test_unknown_preset_and_bad_yaml(tmp_path):
     with pytest.raises(ConfigError, match="unknown preset"):
         Settings.from_preset("ultra")
