@@ -49,14 +49,14 @@ def test_a_retired_setting_in_an_older_config_is_ignored_with_a_warning(tmp_path
     anything and is gone: --config still loads it (a warning says why), and the rest applies."""
     import logging
 
+    import yaml
+
     from colmap_vggtgs.config import RETIRED_SETTINGS
 
     old = Settings.from_preset("default").to_dict()
     old["export"]["final_calibration_iterations"] = 60
     old["ba"]["iterations"] = 77
     p = tmp_path / "config.yaml"
-    import yaml
-
     p.write_text(yaml.safe_dump(old))
     with caplog.at_level(logging.WARNING, logger="colmap_vggtgs.config"):
         s = Settings.from_yaml(p)
