@@ -86,38 +86,36 @@ def refine_submap_transforms(submaps: Sequence[SubmapResult], world_from_submap:
     if not settings.enabled:
         report["message"] = "off (global_ba.enabled)"
         return world, report
+
+    def keep(message: str, level: int = logging.WARNING) -> tuple[list[Sim3], dict[str, Any]]:
+        """The pose graph's transforms, and why."""
+        report["message"] = message
+        log.log(level, "global BA %s", message)
+        return world, report
+
     kf = keyframe_poses_from_submaps(submaps, world, earlier=True)
     if len(submaps) < 2 or len(kf) < settings.min_keyframes:
-        report["message"] = f"skipped: {len(submaps)} submaps, {len(kf)} keyframes (need 2 and {settings.min_keyframes})"
-        log.info("global BA %s", report["message"])
-        return world, report
+        return keep(f"skipped: {len(submaps)} submaps, {len(kf)} keyframes (need 2 and {settings.min_keyframes})",
+                    logging.INFO)
     t0 = time.perf_counter()
     try:
         with tempfile.TemporaryDirectory(prefix="colmap_vggtgs_gba_") as tmp:
             adjusted, stats = _adjust(kf, source, camera, settings, Path(tmp), threads)
     except Exception as e:  # noqa: BLE001 - best effort: the pose graph's result stands
-        report["message"] = f"failed ({type(e).__name__}: {e}); keeping the pose graph's transforms"
-        log.warning("global BA %s", report["message"])
-        return world, report
+        return keep(f"failed ({type(e).__name__}: {e}); keeping the pose graph's transforms")
     report.update(stats)
     report["seconds"] = round(time.perf_counter() - t0, 2)
     common = sorted(set(adjusted) & set(kf))
     if len(common) < max(settings.min_keyframes, int(np.ceil(settings.min_registered * len(kf)))):
-        report["message"] = (f"kept the pose graph's transforms: {len(common)} of {len(kf)} keyframes adjusted "
-                             f"(need {settings.min_registered:.0%})")
-        log.warning("global BA %s", report["message"])
-        return world, report
+        return keep(f"kept the pose graph's transforms: {len(common)} of {len(kf)} keyframes adjusted "
+                    f"(need {settings.min_registered:.0%})")
     if stats["reprojection_error"] > settings.max_reprojection_error:
-        report["message"] = (f"kept the pose graph's transforms: mean reprojection error "
-                             f"{stats['reprojection_error']:.2f} px > {settings.max_reprojection_error} px")
-        log.warning("global BA %s", report["message"])
-        return world, report
+        return keep(f"kept the pose graph's transforms: mean reprojection error "
+                    f"{stats['reprojection_error']:.2f} px > {settings.max_reprojection_error} px")
     # the adjusted keyframes, back onto the pose graph's world (BA fixes its own gauge)
     gauge = fit_similarity(np.stack([adjusted[i] for i in common]), np.stack([kf[i] for i in common]))
     if gauge is None:
-        report["message"] = "kept the pose graph's transforms: the adjusted trajectory is degenerate"
-        log.warning("global BA %s", report["message"])
-        return world, report
+        return keep("kept the pose graph's transforms: the adjusted trajectory is degenerate")
     adjusted = {i: gauge.transform_cam_from_world(T[None])[0] for i, T in adjusted.items()}
     new, moved = [], []
     for sm, G in zip(submaps, world):
