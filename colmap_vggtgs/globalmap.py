@@ -44,9 +44,7 @@ class AlignmentPrefetch:
         self._vlad = VLADDescriptor()  # only its feature parameters are used here
         self._features: dict = {}  # frame index -> Future of [N, 128] RootSIFT
         self._links: dict = {}  # (ref submap index, src submap index) -> Future of GNAResult
-        self._resolved: dict[int, Optional[SubmapResult]] = {}
-        self._next = 0  # the first window whose outcome is not known yet
-        self._prev: Optional[SubmapResult] = None  # the last successful window before _next
+        self._resolved: dict[int, Optional[SubmapResult]] = {}  # window -> its submap or None
         self.busy_seconds = 0.0  # time the background thread spent working
 
     def _submit(self, fn, *args):
@@ -68,18 +66,25 @@ class AlignmentPrefetch:
                 self._features[int(fi)] = self._submit(self._vlad.features, im)
 
     def resolve(self, window: int, submap: Optional[SubmapResult]) -> None:
-        """Window ``window`` is done: ``submap`` is its result, or None if it has none."""
-        self._resolved[int(window)] = submap
-        while self._next in self._resolved:
-            cur = self._resolved.pop(self._next)
-            if cur is not None:
-                if self._prev is not None and _shares_keyframe(self._prev, cur):
-                    from .align.gna import align_consecutive
+        """Window ``window`` is done: ``submap`` is its result, or None if it has none.
 
-                    self._links[(self._prev.index, cur.index)] = self._submit(
-                        align_consecutive, self._prev, cur, self.settings.gna)
-                self._prev = cur
-            self._next += 1
+        Windows may resolve in any order: the link between two successful windows starts once
+        both are known and every window between them is known to have failed."""
+        w = int(window)
+        self._resolved[w] = submap
+
+        def neighbour(k: int, step: int) -> Optional[SubmapResult]:
+            while k in self._resolved and self._resolved[k] is None:
+                k += step
+            return self._resolved.get(k)
+
+        left, right = neighbour(w - 1, -1), neighbour(w + 1, 1)
+        for a, b in ([(left, submap), (submap, right)] if submap is not None else [(left, right)]):
+            if a is None or b is None or (a.index, b.index) in self._links or not _shares_keyframe(a, b):
+                continue
+            from .align.gna import align_consecutive
+
+            self._links[(a.index, b.index)] = self._submit(align_consecutive, a, b, self.settings.gna)
 
     def link(self, ref: SubmapResult, src: SubmapResult):
         """The Future of the GNA link ``ref <- src``, if it was started."""

@@ -402,7 +402,9 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
 
     # Frontends with ``submit`` (the COLMAP frontend: CPU work) compute the priors of the next
     # windows on their own threads while this thread runs the BA; ``ahead`` bounds the
-    # windows (images and priors) held in memory.
+    # windows (images and priors) held in memory. Their BA starts in the order the priors are
+    # ready (a window whose SfM retries its mapping holds up only itself); every result is
+    # the same in any order (each BA is seeded by its window, the frontend keeps window order).
     queue: deque = deque()
     upcoming = iter(todo)
     ahead = 1
@@ -436,16 +438,17 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
             fill()
             if not queue:
                 break
-            wi, wframes, images, fut = queue.popleft()
+            if on_first_wait is not None:
+                on_first_wait()
+                on_first_wait = None
+            with timer.stage("frontend"):  # with submit: the wait for the first prior ready
+                wi, wframes, images, fut = queue.popleft() if ahead == 1 else _first_ready(queue)
             window = windows[wi]
             folder = sub_root / f"{wi:03d}"
             log.info("window %d/%d: %d keyframes (frames %d..%d)", wi + 1, len(windows), len(window),
                      window[0], window[-1])
             try:
-                if on_first_wait is not None:
-                    on_first_wait()
-                    on_first_wait = None
-                with timer.stage("frontend"):  # with submit: the wait for a prior computed ahead
+                with timer.stage("frontend"):
                     if fut is not None:
                         prior = fut.result()
                     else:
@@ -495,6 +498,18 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
     events.sort(key=lambda e: e["window"])  # the in-process order, whatever the completion order
     submaps = [done[wi] for wi in sorted(done)]
     return submaps, events, (frontend.name if frontend is not None else None)
+
+
+def _first_ready(queue: deque):
+    """Remove and return the entry of ``queue`` (``(window, frames, images, future)``) whose
+    future finished first, waiting for one; the earliest window among those already done."""
+    from concurrent.futures import FIRST_COMPLETED, wait
+
+    if not any(e[3].done() for e in queue):
+        wait([e[3] for e in queue], return_when=FIRST_COMPLETED)
+    entry = next(e for e in queue if e[3].done())
+    queue.remove(entry)
+    return entry
 
 
 def _is_oom(e: BaseException) -> bool:

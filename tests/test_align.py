@@ -323,8 +323,8 @@ def test_gap_between_submaps_is_linked_by_pose_continuity():
 
 def test_alignment_prefetch_gives_the_same_alignment(loop_seq, monkeypatch):
     """Features and sequential links computed ahead on the background thread (windows resolved
-    out of order, one failed) give exactly the alignment computed on the spot, and the links
-    are not computed twice."""
+    out of order, one failed) give exactly the alignment computed on the spot; each link starts
+    as soon as both its submaps are known, and none is computed twice."""
     import colmap_vggtgs.align.gna as gna_mod
     from colmap_vggtgs.config import Settings
     from colmap_vggtgs.globalmap import AlignmentPrefetch, align_sequence
@@ -343,7 +343,8 @@ def test_alignment_prefetch_gives_the_same_alignment(loop_seq, monkeypatch):
 
     calls = []
     real = gna_mod.align_consecutive
-    monkeypatch.setattr(gna_mod, "align_consecutive", lambda *a, **k: calls.append(1) or real(*a, **k))
+    monkeypatch.setattr(gna_mod, "align_consecutive",
+                        lambda *a, **k: calls.append((a[0].index, a[1].index)) or real(*a, **k))
     world_a, rep_a = align_sequence(subs, Source(), settings, "cpu")
     n_direct = len(calls)
     assert n_direct == len(subs) - 1
@@ -353,12 +354,13 @@ def test_alignment_prefetch_gives_the_same_alignment(loop_seq, monkeypatch):
     try:
         for k, sm in enumerate(subs):
             pre.add_images(sm.frame_indices, Source().load_many(sm.frame_indices))
-        for k in (1, 0, 3, 2, 6, 5, 4):  # out of order, like Ray workers finishing
+        for k in (1, 0, 4, 3, 6, 5, 2):  # out of order, like BA workers finishing
             pre.resolve(k, subs[k] if k < len(subs) else None)
         world_b, rep_b = align_sequence(subs, Source(), settings, "cpu", prefetch=pre)
     finally:
         pre.close()
-    assert len(calls) == n_direct  # every link came from the prefetch, none twice
+    # every link came from the prefetch, none twice, each started once both its submaps were known
+    assert calls == [(0, 1), (3, 4), (4, 5), (1, 2), (2, 3)]
     assert pre.busy_seconds > 0
     assert rep_a["loops"] == rep_b["loops"] and rep_a["sequential"] == rep_b["sequential"]
     for a, b in zip(world_a, world_b):

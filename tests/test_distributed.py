@@ -50,9 +50,18 @@ def _reconstruct(sequence, out, settings=None, **kw):
 
 @pytest.fixture(scope="module")
 def reference(sequence, tmp_path_factory):
-    """The in-process run (workers=1, no Ray)."""
+    """The in-process run (workers=1, no Ray), with one torch thread like each worker of the
+    other runs here (two cores): float32 sums split over two threads round differently, and
+    eight BA iterations carry that to 2e-6 of the calibration."""
+    import torch
+
+    threads = torch.get_num_threads()
     out = tmp_path_factory.mktemp("ref") / "out"
-    _reconstruct(sequence, out)
+    torch.set_num_threads(1)
+    try:
+        _reconstruct(sequence, out)
+    finally:
+        torch.set_num_threads(threads)
     return out
 
 

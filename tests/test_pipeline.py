@@ -226,3 +226,66 @@ def test_failed_window_is_reported_and_the_run_goes_on(sequence_folder, tmp_path
         assert summary["alignment"]["breaks"], "windows 0 and 2 share no keyframe: the chain must say so"
     assert len(_traj(out)) == runner.SEQUENCE["num_frames"]
     assert "frontend failed" in (out / "run.log").read_text()
+
+
+@pytest.mark.slow
+def test_a_late_prior_holds_up_only_its_own_window(sequence_folder, tmp_path, monkeypatch):
+    """With priors computed ahead (a frontend with ``submit``), each window's BA starts when its
+    prior is ready: window 1's prior, held back until window 2's BA has started, delays no other
+    window. The model is the one of priors taken in window order (frame for frame, bit for bit)."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from colmap_vggtgs import distributed
+    from colmap_vggtgs.frontend.synthetic import GroundTruthFrontend
+    from colmap_vggtgs.pipeline import reconstruct
+
+    seq, images = sequence_folder
+    gt = GroundTruthFrontend(seq, runner.PERTURB)
+    started: list[int] = []
+    window_2_started = threading.Event()
+    real_job = distributed.run_ba_job
+
+    def recording_job(job, progress=None):
+        started.append(job.index)
+        if job.index == 2:
+            window_2_started.set()
+        return real_job(job, progress=progress)
+
+    monkeypatch.setattr(distributed, "run_ba_job", recording_job)
+
+    class SlowSecondWindow:
+        name = "synthetic"
+        workers = 3
+
+        def __init__(self) -> None:
+            self.pool = ThreadPoolExecutor(self.workers)
+            self.submitted = 0
+
+        def infer(self, frames, imgs):
+            return gt.infer(frames, imgs)
+
+        def submit(self, frames, imgs):
+            k, self.submitted = self.submitted, self.submitted + 1
+
+            def prior():
+                if k == 1:  # in window order this wait would time out: window 2 waits for window 1
+                    window_2_started.wait(timeout=20)
+                return gt.infer(frames, imgs)
+
+            return self.pool.submit(prior)
+
+        def close(self) -> None:
+            self.pool.shutdown(wait=True)
+
+    cheap = runner.settings().merged({"windows": {"size": 2, "min_tail": 1}, "ba": {"iterations": 8, "densify_from": 100},
+                                      "tracking": {"iterations": 2}})
+    late, in_order = tmp_path / "late", tmp_path / "in_order"
+    reconstruct(images, late, cheap, progress=False, frontend=SlowSecondWindow())
+    assert len(started) >= 3, "the sequence must have at least three windows for this test"
+    assert started.index(2) < started.index(1), f"BA start order {started}"
+    started.clear()
+    reconstruct(images, in_order, cheap, progress=False, frontend=gt)  # infer only: window order
+    assert started == sorted(started)
+    np.testing.assert_array_equal(_traj(late), _traj(in_order))
+    assert (late / "keyframes.tum").read_text() == (in_order / "keyframes.tum").read_text()

@@ -350,6 +350,9 @@ class ColmapFrontend:
                             "relaxed_init=%s, fixed focal=%s", n_reg, S, *attempts[k + 1])
         timings["map"] = time.perf_counter() - t
         self.last_timings = timings
+        logger.debug("colmap frontend: window %s..%s: features %.1f s, matching %.1f s, mapping %.1f s (%d run(s))",
+                     frames[0].name, frames[-1].name, timings["extract"], timings["match"], timings["map"],
+                     k + 1)
         if rec is None:
             why = f" ({'; '.join(errors)})" if errors else ""
             raise FrontendError(
