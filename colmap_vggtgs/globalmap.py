@@ -45,6 +45,9 @@ class AlignmentPrefetch:
         self._features: dict = {}  # frame index -> Future of [N, 128] RootSIFT
         self._links: dict = {}  # (ref submap index, src submap index) -> Future of GNAResult
         self._resolved: dict[int, Optional[SubmapResult]] = {}  # window -> its submap or None
+        self._window_frames: dict[int, list[int]] = {}  # window -> its prior's frames ([]: none)
+        self._num_windows: Optional[int] = None
+        self._vocabulary = None  # (frame indices, Future of their VLAD descriptors)
         self.busy_seconds = 0.0  # time the background thread spent working
 
     def _submit(self, fn, *args):
@@ -65,6 +68,41 @@ class AlignmentPrefetch:
             if int(fi) not in self._features:
                 self._features[int(fi)] = self._submit(self._vlad.features, im)
 
+    def expect(self, num_windows: int) -> None:
+        """The run has ``num_windows`` windows (their priors are announced by :meth:`prior`)."""
+        self._num_windows = int(num_windows)
+        self._start_vocabulary()
+
+    def prior(self, window: int, frame_indices) -> None:
+        """Window ``window``'s prior holds these frames (its submap will, unless its BA fails).
+
+        Once every window's frames are known, the retrieval vocabulary and descriptors of
+        all of them are computed, before the last bundle adjustments end; the alignment uses
+        them when its submaps hold exactly those frames."""
+        self._window_frames.setdefault(int(window), [int(i) for i in frame_indices])
+        self._start_vocabulary()
+
+    def _start_vocabulary(self) -> None:
+        if (self._vocabulary is not None or not self.settings.loops.enabled or self._num_windows is None
+                or len(self._window_frames) < self._num_windows):
+            return
+        order = [i for w in sorted(self._window_frames) for i in self._window_frames[w]]
+        futs = [self._features.get(i) for i in order]
+        if not order or None in futs:
+            return
+        from .align.retrieval import VLADDescriptor
+
+        # the features were submitted earlier to this one-thread pool: they are done first
+        self._vocabulary = (order, self._submit(lambda: VLADDescriptor().fit_describe_features(
+            [f.result() for f in futs])))
+
+    def descriptors(self, frame_indices):
+        """The Future of the VLAD descriptors of exactly these frames (vocabulary fit on them),
+        if they were started."""
+        if self._vocabulary is None or self._vocabulary[0] != [int(i) for i in frame_indices]:
+            return None
+        return self._vocabulary[1]
+
     def resolve(self, window: int, submap: Optional[SubmapResult]) -> None:
         """Window ``window`` is done: ``submap`` is its result, or None if it has none.
 
@@ -72,6 +110,8 @@ class AlignmentPrefetch:
         both are known and every window between them is known to have failed."""
         w = int(window)
         self._resolved[w] = submap
+        self._window_frames.setdefault(w, [] if submap is None else [int(i) for i in submap.frame_indices])
+        self._start_vocabulary()
 
         def neighbour(k: int, step: int) -> Optional[SubmapResult]:
             while k in self._resolved and self._resolved[k] is None:
@@ -203,13 +243,27 @@ def _median_depth(res: SubmapResult) -> float:
     return float(np.median(meds)) if meds else 0.0
 
 
+def _describe(submaps, images_of: Callable[[int], np.ndarray], prefetch: Optional[AlignmentPrefetch]):
+    """VLAD descriptors [sum of S_k, D] of every submap's keyframes, the vocabulary fit on them
+    (from the prefetched features where there are)."""
+    from .align.retrieval import VLADDescriptor
+
+    vlad = VLADDescriptor()
+    feats = []
+    for k, res in enumerate(submaps):
+        futs = [prefetch.features(fi) if prefetch is not None else None for fi in res.frame_indices]
+        ims = images_of(k) if None in futs else [None] * len(futs)  # read only what was not prefetched
+        feats += [f.result() if f is not None else vlad.features(im) for f, im in zip(futs, ims)]
+    return vlad.fit_describe_features(feats)
+
+
 def _loops(submaps, source, settings: Settings, chain: list[Sim3], report: dict, frontend_factory,
            prefetch: Optional[AlignmentPrefetch] = None):
     """Retrieval, bridge and GNA verification for every submap; accepted edges."""
     if not settings.loops.enabled or len(submaps) < settings.loops.min_submap_gap + 1:
         return []
     from .align.loops import colmap_bridge, verify_loop, vggt_bridge
-    from .align.retrieval import VLADDescriptor, find_loop_candidates
+    from .align.retrieval import find_loop_candidates
 
     loaded: dict[int, np.ndarray] = {}
 
@@ -219,13 +273,9 @@ def _loops(submaps, source, settings: Settings, chain: list[Sim3], report: dict,
         return loaded[k]
 
     try:
-        vlad = VLADDescriptor()
-        feats = []
-        for k, res in enumerate(submaps):
-            futs = [prefetch.features(fi) if prefetch is not None else None for fi in res.frame_indices]
-            ims = images_of(k) if None in futs else [None] * len(futs)  # read only what was not prefetched
-            feats += [f.result() if f is not None else vlad.features(im) for f, im in zip(futs, ims)]
-        all_desc = vlad.fit_describe_features(feats)
+        ahead = prefetch.descriptors([i for res in submaps for i in res.frame_indices]) \
+            if prefetch is not None else None
+        all_desc = ahead.result() if ahead is not None else _describe(submaps, images_of, prefetch)
     except Exception as e:  # retrieval is best effort: no loops rather than no model
         log.warning("loop retrieval unavailable (%s); continuing without loop closure", e)
         return []

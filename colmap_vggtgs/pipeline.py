@@ -385,6 +385,8 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
             prefetch.resolve(wi, done[wi])
         runfolder.update_state(out_dir, submaps_done=len(done), last_window=wi)
 
+    if prefetch is not None:
+        prefetch.expect(len(windows))
     todo = []  # windows to compute, in order
     for wi in range(len(windows)):
         folder = sub_root / f"{wi:03d}"
@@ -463,6 +465,8 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
                 continue
             finally:
                 del images, fut
+            if prefetch is not None:
+                prefetch.prior(wi, prior.frame_indices)
             if ahead > 1:
                 fill()  # the next windows start before this one's BA
             with timer.stage("ba"):  # in process: the BA itself; Ray: waiting for a free slot

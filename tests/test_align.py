@@ -350,17 +350,30 @@ def test_alignment_prefetch_gives_the_same_alignment(loop_seq, monkeypatch):
     assert n_direct == len(subs) - 1
 
     calls.clear()
+    import threading
+
+    from colmap_vggtgs.align.retrieval import VLADDescriptor
+
+    fits = []
+    real_fit = VLADDescriptor.fit_describe_features
+    monkeypatch.setattr(VLADDescriptor, "fit_describe_features",
+                        lambda self, d: fits.append(threading.current_thread().name) or real_fit(self, d))
     pre = AlignmentPrefetch(settings)
     try:
+        pre.expect(len(subs) + 1)
         for k, sm in enumerate(subs):
             pre.add_images(sm.frame_indices, Source().load_many(sm.frame_indices))
+            pre.prior(k, sm.frame_indices)
         for k in (1, 0, 4, 3, 6, 5, 2):  # out of order, like BA workers finishing
             pre.resolve(k, subs[k] if k < len(subs) else None)
+        assert pre.descriptors(subs[0].frame_indices) is None, "descriptors of other frames are not these"
         world_b, rep_b = align_sequence(subs, Source(), settings, "cpu", prefetch=pre)
     finally:
         pre.close()
     # every link came from the prefetch, none twice, each started once both its submaps were known
     assert calls == [(0, 1), (3, 4), (4, 5), (1, 2), (2, 3)]
+    # the vocabulary and descriptors were made on the prefetch thread once every prior was known
+    assert len(fits) == 1 and fits[0].startswith("colmap-vggtgs-align"), fits
     assert pre.busy_seconds > 0
     assert rep_a["loops"] == rep_b["loops"] and rep_a["sequential"] == rep_b["sequential"]
     for a, b in zip(world_a, world_b):
