@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
@@ -44,39 +45,38 @@ def export_camera(submaps: Sequence[SubmapResult], model: str) -> tuple[Camera, 
     return cam, 0.0
 
 
-def export_run(*, out_dir: Path, input_path: Path, frames: list[Frame], load_image: Callable,
-               submaps: list[SubmapResult], world_from_submap: list[Sim3], cam_from_world: np.ndarray,
-               keyframe_indices: list[int], settings: Settings, events: list[dict], align_report: dict,
-               timings: dict, elapsed: float, device: str, original_size: tuple[int, int],
-               frontend: str = "") -> dict[str, Any]:
-    """Write the model, PLY, undistorted set, images, trajectories, calibration and report.
+@dataclass
+class ExportStart:
+    """What the export needs of the submaps alone, done before the poses are final
+    (:func:`start_export`): the shared camera, the cameras written (one, or one per submap with
+    each frame's index), and the undistorted images under way (None: not written)."""
 
-    The undistorted images depend on the cameras alone, so COLMAP warps them on a background
-    thread (its own C++ threads, the interpreter lock released) from the moment ``OUT/images``
-    exists, while this thread chooses the points3D, writes the model, the PLY and the
-    calibration and draws the report's figures; the undistorted model follows ``OUT/sparse/0``.
-    The files are those of writing everything one after the other.
-    """
-    from .exporters.calibration import write_calibration
-    from .exporters.colmap_model import colmap_frames_model, write_colmap_model
+    camera: Camera
+    refit_rms: float
+    cameras: Any  # the Camera, or a list of per-submap Cameras
+    assignment: Optional[np.ndarray]  # [N] camera index of each frame (per-submap cameras)
+    undistort: Any = None  # exporters.undistort.UndistortedWriter, or None
+
+    def close(self) -> None:
+        """Cancel the undistortion if it has not finished (a run that stops before its export)."""
+        if self.undistort is not None:
+            self.undistort.close()
+
+
+def start_export(out_dir: Path, frames: list[Frame], submaps: list[SubmapResult], settings: Settings,
+                 original_size: tuple[int, int], load_image: Callable, events: list[dict]) -> ExportStart:
+    """The export's first part, which depends on the submaps' cameras and not on the poses:
+    the shared camera, ``OUT/images``, and the undistorted images, warped by COLMAP on a
+    background thread (the undistorted model follows ``OUT/sparse/0`` in :func:`export_run`).
+
+    The pipeline calls it once the bundle adjustments are done on a GPU run, so the warping
+    uses the CPU cores that the alignment and the tracking leave idle."""
+    from .exporters.colmap_model import colmap_frames_model
     from .exporters.images import link_images
-    from .exporters.ply import write_gaussians_ply
-    from .exporters.report import make_summary, report_figures, write_report
-    from .exporters.trajectory import write_trajectories
-    from . import runfolder
 
-    out_dir = Path(out_dir)
     ex = settings.export
     model = ex.camera_model
     camera, refit_rms = export_camera(submaps, model)
-
-    # Keyframes observe the points3D (each with the depth rendered by the submap that posed it).
-    owner: dict[int, tuple[int, int]] = {}
-    for k, s in enumerate(submaps):
-        for local, fi in enumerate(s.frame_indices):
-            owner.setdefault(int(fi), (k, local))
-    kf = [i for i in keyframe_indices if i in owner]
-    write_trajectories(out_dir, frames, cam_from_world, kf)
     link_images(out_dir, frames, copy=ex.copy_images, load_image=load_image)
     if ex.per_submap_cameras:
         cams = []
@@ -88,21 +88,62 @@ def export_run(*, out_dir: Path, input_path: Path, frames: list[Frame], load_ima
     else:
         cam_arg, assignment = camera, None
     undistort = None
-    if ex.undistorted:  # first, as it takes longest (on 2 cores it is the critical path)
-        # raises what write_colmap_model would (bad poses or cameras) before anything starts
-        frames_model = colmap_frames_model(frames, cam_from_world, cam_arg, original_size, ex,
+    if ex.undistorted:  # it takes longest (on 2 cores it is the export's critical path)
+        # the undistorted images depend on the cameras alone: the poses are placeholders here
+        # (write_colmap_model checks the real ones; the model written is the final one)
+        placeholder = np.broadcast_to(np.eye(4), (len(frames), 4, 4))
+        frames_model = colmap_frames_model(frames, placeholder, cam_arg, original_size, ex,
                                            camera_assignment=assignment)
         undistort = _start_undistorted(out_dir, frames_model, events)
+    return ExportStart(camera, refit_rms, cam_arg, assignment, undistort)
 
-    loops = align_report.get("loops", [])
-    cands = [{"query": r.get("query_submap"), "match": r.get("matched_submap"), "accepted": r.get("accepted"),
-              "loss": r.get("loss"), "log_scale": r.get("delta_s"), "reason": r.get("reason")} for r in loops]
-    summary_args = dict(
-        frames=len(frames), keyframes=len(keyframe_indices), submaps=submaps,
-        loops_accepted=align_report.get("loops_accepted", 0), loops_rejected=align_report.get("loops_rejected", 0),
-        loop_candidates=cands, camera=camera.scaled(*original_size), camera_model=model,
-        timings={**timings, "total": elapsed}, cam_from_world=cam_from_world, keyframe_indices=kf)
+
+def export_run(*, out_dir: Path, input_path: Path, frames: list[Frame], load_image: Callable,
+               submaps: list[SubmapResult], world_from_submap: list[Sim3], cam_from_world: np.ndarray,
+               keyframe_indices: list[int], settings: Settings, events: list[dict], align_report: dict,
+               timings: dict, elapsed: float, device: str, original_size: tuple[int, int],
+               frontend: str = "", started: Optional[ExportStart] = None) -> dict[str, Any]:
+    """Write the model, PLY, undistorted set, images, trajectories, calibration and report.
+
+    The undistorted images depend on the cameras alone, so COLMAP warps them on a background
+    thread (its own C++ threads, the interpreter lock released) from the moment ``OUT/images``
+    exists (:func:`start_export`; ``started``: its result, when the caller ran it earlier),
+    while this thread chooses the points3D, writes the model, the PLY and the calibration and
+    draws the report's figures; the undistorted model follows ``OUT/sparse/0``. The files are
+    those of writing everything one after the other.
+    """
+    from .exporters.calibration import write_calibration
+    from .exporters.colmap_model import write_colmap_model
+    from .exporters.ply import write_gaussians_ply
+    from .exporters.report import make_summary, report_figures, write_report
+    from .exporters.trajectory import write_trajectories
+    from . import runfolder
+
+    out_dir = Path(out_dir)
+    ex = settings.export
+    model = ex.camera_model
+    if started is None:
+        started = start_export(out_dir, frames, submaps, settings, original_size, load_image, events)
+    camera, refit_rms, undistort = started.camera, started.refit_rms, started.undistort
+    cam_arg, assignment = started.cameras, started.assignment
+
     try:
+        # Keyframes observe the points3D (each with the depth rendered by the submap that posed it).
+        owner: dict[int, tuple[int, int]] = {}
+        for k, s in enumerate(submaps):
+            for local, fi in enumerate(s.frame_indices):
+                owner.setdefault(int(fi), (k, local))
+        kf = [i for i in keyframe_indices if i in owner]
+        write_trajectories(out_dir, frames, cam_from_world, kf)
+
+        loops = align_report.get("loops", [])
+        cands = [{"query": r.get("query_submap"), "match": r.get("matched_submap"), "accepted": r.get("accepted"),
+                  "loss": r.get("loss"), "log_scale": r.get("delta_s"), "reason": r.get("reason")} for r in loops]
+        summary_args = dict(
+            frames=len(frames), keyframes=len(keyframe_indices), submaps=submaps,
+            loops_accepted=align_report.get("loops_accepted", 0), loops_rejected=align_report.get("loops_rejected", 0),
+            loop_candidates=cands, camera=camera.scaled(*original_size), camera_model=model,
+            timings={**timings, "total": elapsed}, cam_from_world=cam_from_world, keyframe_indices=kf)
         # The merged map in the world frame and the keyframes' depth in world units, in one pass
         # over the submaps: a StoredSubmap reads both from its folder through a cache of a few
         # submaps, so two passes read every submap twice.

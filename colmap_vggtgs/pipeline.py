@@ -142,6 +142,7 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
     timer = _Timer()
     t_start = time.perf_counter()
     executor = None  # local BA worker processes (ba.processes), shut down when the run ends
+    started = None  # finalize.ExportStart of a GPU run: the export's first part, begun after the BA
     state = runfolder.prepare(out_dir, input_path, overwrite=overwrite, resume=resume)
     file_handler = _attach_run_log(out_dir)
     try:
@@ -227,6 +228,16 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
                 raise OptimizationError("no window could be reconstructed (see run.log): "
                                         "the frontend failed on every window")
 
+            # On a GPU run the export's pose-free first part (OUT/images, the undistorted images
+            # warped on COLMAP's threads) starts now, on the CPU cores that the alignment and the
+            # tracking leave idle. Not on the CPU: there the tracking uses every core.
+            if device.type == "cuda":
+                from .finalize import start_export
+
+                with timer.stage("export_start"):
+                    started = start_export(out_dir, frames, submaps, settings, tuple(source.original_size),
+                                           source.load_original, events)
+
             # 4. alignment, loops, pose graph -------------------------------------------------
             if warm is not None:
                 warm.join(timer)
@@ -253,7 +264,7 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         with timer.stage("export"):
             summary = _export(out_dir, input_path, frames, source, submaps, world_from_submap, cam_from_world,
                               kf_indices, kf_cam_from_world, settings, events, align_report, timer,
-                              time.perf_counter() - t_start, device, frontend_name)
+                              time.perf_counter() - t_start, device, frontend_name, started)
         if timer.cuda:
             runfolder.update_state(out_dir, gpu_peak_mib=timer.gpu_peak_mib)
         runfolder.mark_complete(out_dir)
@@ -261,6 +272,8 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
 
         return RunResult(out_dir, summary, format_summary_table(summary))
     finally:
+        if started is not None:
+            started.close()  # a run that stopped before its export leaves no undistortion running
         if executor is not None:
             executor.close()
         logging.getLogger("colmap_vggtgs").removeHandler(file_handler)
@@ -623,11 +636,11 @@ def _all_frame_poses(frames, source, submaps, world_from_submap, settings: Setti
 
 def _export(out_dir, input_path, frames, source, submaps, world_from_submap, cam_from_world, kf_indices,
             kf_cam_from_world, settings: Settings, events, align_report, timer: _Timer, elapsed: float, device,
-            frontend_name: str):
+            frontend_name: str, started=None):
     from .finalize import export_run
 
     return export_run(out_dir=out_dir, input_path=input_path, frames=frames, load_image=source.load_original,
                       submaps=submaps, world_from_submap=world_from_submap, cam_from_world=cam_from_world,
                       keyframe_indices=kf_indices, settings=settings, events=events, align_report=align_report,
                       timings=timer.timings, elapsed=elapsed, device=str(device),
-                      original_size=tuple(source.original_size), frontend=frontend_name or "")
+                      original_size=tuple(source.original_size), frontend=frontend_name or "", started=started)

@@ -94,3 +94,25 @@ def test_a_failed_model_stops_the_undistortion_and_leaves_no_temporary(run_input
     with pytest.raises(ExportError, match="simulated"):
         export_run(out_dir=out, events=[], **run_inputs)
     assert not (out / "undistorted").exists() and _temporaries(out) == []
+
+
+def test_the_export_started_before_the_poses_are_final_writes_the_same_files(run_inputs, tmp_path):
+    """A GPU run starts the export's pose-free part (OUT/images, the undistorted images) once the
+    BA is done, before alignment and tracking: the run folder is the one of the export in one go,
+    and a run that stops before its export leaves no undistorted set and no temporary."""
+    from colmap_vggtgs.finalize import start_export
+
+    def start(out):
+        return start_export(out, run_inputs["frames"], run_inputs["submaps"], run_inputs["settings"],
+                            run_inputs["original_size"], run_inputs["load_image"], [])
+
+    one, two = tmp_path / "one", tmp_path / "two"
+    export_run(out_dir=one, events=[], **run_inputs)
+    export_run(out_dir=two, events=[], started=start(two), **run_inputs)
+    ta, tb = _tree(one), _tree(two)
+    assert sorted(ta) == sorted(tb) and "undistorted/sparse/0/cameras.bin" in ta
+    # the report, the summary and the run state name their own folder
+    assert [k for k in ta if ta[k] != tb[k] and k not in ("report.html", "summary.json", "run.json")] == []
+    stopped = tmp_path / "stopped"
+    start(stopped).close()
+    assert not (stopped / "undistorted").exists() and _temporaries(stopped) == []
