@@ -143,6 +143,7 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
     t_start = time.perf_counter()
     executor = None  # local BA worker processes (ba.processes), shut down when the run ends
     started = None  # finalize.ExportStart of a GPU run: the export's first part, begun after the BA
+    tracker = None  # tracking.InteriorTracker of a GPU run: tracking during the submap stage
     state = runfolder.prepare(out_dir, input_path, overwrite=overwrite, resume=resume)
     file_handler = _attach_run_log(out_dir)
     try:
@@ -217,12 +218,20 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         from .globalmap import AlignmentPrefetch
 
         prefetch = AlignmentPrefetch(settings)
+        # On a GPU this process only waits for its BA workers: each finished submap's interior
+        # non-keyframes are tracked meanwhile (they depend on that submap alone). Not for a
+        # video, whose decoder reads in order (the windows' frames are read meanwhile).
+        if device.type == "cuda" and settings.tracking.enabled and source.kind != "video":
+            from .tracking import InteriorTracker
+
+            tracker = InteriorTracker(frames, source.load, settings.tracking, device)
         try:
             submaps, events, frontend_name = _run_submaps(frames, source, windows, settings, device, out_dir,
                                                           resume, progress, timer, workers=workers,
                                                           ray_address=ray_address, frontend=frontend,
                                                           prefetch=prefetch, executor=executor,
-                                                          on_first_wait=warm.start if warm is not None else None)
+                                                          on_first_wait=warm.start if warm is not None else None,
+                                                          tracker=tracker)
             frontend_name = frontend_name or state.get("frontend", "")
             if not submaps:
                 raise OptimizationError("no window could be reconstructed (see run.log): "
@@ -256,8 +265,13 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         # 5. every-frame poses ------------------------------------------------------------------
         runfolder.update_state(out_dir, stage="tracking")
         with timer.stage("tracking"):
+            interior = None
+            if tracker is not None:
+                interior = tracker.results()
+                tracker.close()
+                timer.timings["tracking_ahead_task_total"] = tracker.busy_seconds
             cam_from_world, kf_cam_from_world, kf_indices = _all_frame_poses(
-                frames, source, submaps, world_from_submap, settings, device, progress)
+                frames, source, submaps, world_from_submap, settings, device, progress, interior)
 
         # 6. export --------------------------------------------------------------------------
         runfolder.update_state(out_dir, stage="export")
@@ -272,6 +286,8 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
 
         return RunResult(out_dir, summary, format_summary_table(summary))
     finally:
+        if tracker is not None:
+            tracker.close()
         if started is not None:
             started.close()  # a run that stopped before its export leaves no undistortion running
         if executor is not None:
@@ -344,13 +360,15 @@ class _WarmUp:
 
 def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: Path, resume: bool,
                  progress: bool, timer: _Timer, workers: int = 1, ray_address=None, frontend=None,
-                 prefetch=None, executor=None, on_first_wait: Optional[Callable[[], None]] = None):
+                 prefetch=None, executor=None, on_first_wait: Optional[Callable[[], None]] = None,
+                 tracker=None):
     """Priors on the driver, bundle adjustment through an executor (in process; local worker
     processes, ``executor``, a ``distributed.LocalProcessExecutor`` started by the caller; or
     Ray tasks with ``workers > 1`` / ``ray_address``: the frontend of window i+1 runs while the
     BA of window i does). Finished submaps come back as ``distributed.StoredSubmap``s: their
     Gaussians and depth stay in ``OUT/submaps/NNN`` until a later stage reads them.
-    ``prefetch`` (an ``AlignmentPrefetch``) is told every window's images and outcome;
+    ``prefetch`` (an ``AlignmentPrefetch``) is told every window's images and outcome, and
+    ``tracker`` (a ``tracking.InteriorTracker``) is given every finished submap;
     ``on_first_wait`` is called once, when this thread first waits for a prior."""
     from . import distributed
     from .frontend import make_frontend
@@ -396,6 +414,8 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
         done[wi] = cache.stored(out.header, folder)
         if prefetch is not None:
             prefetch.resolve(wi, done[wi])
+        if tracker is not None:
+            tracker.add(done[wi])
         runfolder.update_state(out_dir, submaps_done=len(done), last_window=wi)
 
     if prefetch is not None:
@@ -408,6 +428,8 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
                 done[wi] = cache.stored(load_submap(folder), folder)
                 if prefetch is not None:
                     prefetch.resolve(wi, done[wi])
+                if tracker is not None:
+                    tracker.add(done[wi])
                 log.info("resume: submap %d loaded from %s", wi, folder)
                 overall.update(1)
                 continue
@@ -619,8 +641,10 @@ def _global_ba(submaps, world_from_submap, source, settings: Settings, align_rep
     return world
 
 
-def _all_frame_poses(frames, source, submaps, world_from_submap, settings: Settings, device, progress: bool):
-    """cam_from_world [N, 4, 4] for every frame, plus keyframe poses (each keyframe once)."""
+def _all_frame_poses(frames, source, submaps, world_from_submap, settings: Settings, device, progress: bool,
+                     interior=None):
+    """cam_from_world [N, 4, 4] for every frame, plus keyframe poses (each keyframe once);
+    ``interior``: the submaps' interior frames tracked earlier (``InteriorTracker.results``)."""
     from .tracking import keyframe_poses_from_submaps, track_frames
 
     # the overlap keyframe keeps its earlier submap's pose
@@ -629,7 +653,7 @@ def _all_frame_poses(frames, source, submaps, world_from_submap, settings: Setti
 
     with _progress(progress, len(frames) - len(kf_indices), "tracking") as bar:
         cam_from_world = track_frames(frames, source.load, kf_pose, submaps, world_from_submap,
-                                      settings.tracking, device, progress=bar.update)
+                                      settings.tracking, device, progress=bar.update, interior=interior)
     kf_cfw = np.stack([kf_pose[i] for i in kf_indices])
     return cam_from_world, kf_cfw, kf_indices
 

@@ -202,11 +202,76 @@ def refine_poses(gaussians: Gaussians, camera: Camera, images: torch.Tensor, cam
     return T.detach(), e.detach(), loss0.detach(), loss1.detach()
 
 
+def interior_frames(submap: SubmapResult) -> list[int]:
+    """The non-keyframes strictly between ``submap``'s first and last keyframe, in order.
+
+    Whatever the other submaps are, :func:`submap_for_frame` gives them this submap, and their
+    initial pose interpolates two of its own keyframes: their tracking depends on this submap
+    alone, not on the alignment (:class:`InteriorTracker` runs it while later windows are
+    still being mapped)."""
+    own = {int(i) for i in submap.frame_indices}
+    return [f for f in range(min(own) + 1, max(own)) if f not in own]
+
+
+def _initial_pose(frame: Frame, sm: SubmapResult, ts: Mapping[int, float]):
+    """(pose in the submap frame, exposure, whether it interpolates two keyframes of ``sm``)."""
+    order = np.argsort(sm.frame_indices)
+    kfi = np.asarray(sm.frame_indices)[order]
+    prev = np.nonzero(kfi <= frame.index)[0]
+    nxt = np.nonzero(kfi > frame.index)[0]
+    if len(prev) and len(nxt):
+        a, b = order[prev[-1]], order[nxt[0]]
+        alpha = _fraction(frame, int(sm.frame_indices[a]), int(sm.frame_indices[b]), ts)
+        return interpolate_pose(sm.cam_from_world[a], sm.cam_from_world[b], alpha), \
+            np.asarray(sm.exposure[a], np.float64), True
+    a = order[prev[-1]] if len(prev) else order[nxt[0]]
+    return np.asarray(sm.cam_from_world[a], np.float64), np.asarray(sm.exposure[a], np.float64), False
+
+
+def _refine_group(frames: Sequence[Frame], load_image, sm: SubmapResult, g, items, settings: TrackingSettings,
+                  on_chunk: Optional[Callable[[int], None]] = None) -> dict[int, tuple]:
+    """Refined poses (submap frame) of ``items`` [(position in frames, initial T, exposure)],
+    ``settings.batch_size`` at a time in order: {position: (T_sub, loss before, loss after)}
+    (losses NaN when refinement is off)."""
+    out: dict[int, tuple] = {}
+    for s in range(0, len(items), max(settings.batch_size, 1)):
+        chunk = items[s:s + settings.batch_size]
+        T_init = np.stack([c[1] for c in chunk])
+        if settings.enabled:
+            imgs = np.stack([_load(load_image, frames[c[0]], sm.camera) for c in chunk])
+            expo = torch.as_tensor(np.stack([c[2] for c in chunk]))
+            T_ref, _, l0, l1 = refine_poses(g, sm.camera, torch.as_tensor(imgs), torch.as_tensor(T_init),
+                                            settings, expo)
+            T_sub, l0, l1 = T_ref.cpu().numpy().astype(np.float64), l0.cpu().numpy(), l1.cpu().numpy()
+        else:
+            T_sub, l0, l1 = T_init, np.full(len(chunk), np.nan), np.full(len(chunk), np.nan)
+        for j, c in enumerate(chunk):
+            out[c[0]] = (T_sub[j], float(l0[j]), float(l1[j]))
+        if on_chunk is not None:
+            on_chunk(len(chunk))
+    return out
+
+
+def track_interior(frames: Sequence[Frame], load_image: Callable[[Frame], np.ndarray], submap: SubmapResult,
+                   settings: TrackingSettings, device: torch.device | str = "cpu") -> dict[int, tuple]:
+    """The :func:`interior_frames` of ``submap`` tracked as :func:`track_frames` tracks them:
+    {frame position: (cam_from_submap [4, 4], loss before, loss after)}."""
+    ts = {f.index: f.timestamp for f in frames}
+    items = []
+    for f in interior_frames(submap):
+        T, e, _ = _initial_pose(frames[f], submap, ts)
+        items.append((f, T, e))
+    if not items:
+        return {}
+    g = submap.gaussians.to(device) if settings.enabled else None
+    return _refine_group(frames, load_image, submap, g, items, settings)
+
+
 def track_frames(frames: Sequence[Frame], load_image: Callable[[Frame], np.ndarray],
                  keyframe_poses_world: Optional[Mapping[int, np.ndarray]], submaps: Sequence[SubmapResult],
                  world_from_submap: Sequence[Sim3], settings: TrackingSettings,
-                 device: torch.device | str = "cpu", progress: Optional[Callable[[int, int], None]] = None
-                 ) -> np.ndarray:
+                 device: torch.device | str = "cpu", progress: Optional[Callable[[int, int], None]] = None,
+                 interior: Optional[Mapping[int, Mapping[int, tuple]]] = None) -> np.ndarray:
     """World poses of every input frame.
 
     ``frames``: all N input frames (``Frame.index`` = position); ``load_image(frame)`` returns
@@ -214,8 +279,13 @@ def track_frames(frames: Sequence[Frame], load_image: Callable[[Frame], np.ndarr
     ``keyframe_poses_world``: {frame index: [4, 4] world cam_from_world} of the keyframes
     (None: :func:`keyframe_poses_from_submaps`); ``submaps`` with their optimised
     ``world_from_submap`` (x_world = s R x_submap + t).
+    ``interior``: {submap index: :func:`track_interior` result} computed earlier (the same
+    poses, not computed again).
     Returns cam_from_world [N, 4, 4] float64 in the world frame (rigid; world units).
     With ``settings.enabled`` False the interpolated poses are returned unrefined.
+
+    A submap's interior frames (:func:`interior_frames`) are batched apart from its others,
+    so that their result does not depend on the rest of the sequence.
     """
     if len(submaps) != len(world_from_submap):
         raise ValueError(f"{len(submaps)} submaps but {len(world_from_submap)} world_from_submap transforms")
@@ -233,55 +303,89 @@ def track_frames(frames: Sequence[Frame], load_image: Callable[[Frame], np.ndarr
             out[pos] = kf_world[fr.index]
             continue
         k = submap_for_frame(fr.index, submaps)
-        sm = submaps[k]
-        order = np.argsort(sm.frame_indices)
-        kfi = np.asarray(sm.frame_indices)[order]
-        prev = np.nonzero(kfi <= fr.index)[0]
-        nxt = np.nonzero(kfi > fr.index)[0]
-        if len(prev) and len(nxt):
-            a, b = order[prev[-1]], order[nxt[0]]
-            alpha = _fraction(fr, int(sm.frame_indices[a]), int(sm.frame_indices[b]), ts)
-            T = interpolate_pose(sm.cam_from_world[a], sm.cam_from_world[b], alpha)
-            e = np.asarray(sm.exposure[a], np.float64)
-        else:
-            a = order[prev[-1]] if len(prev) else order[nxt[0]]
-            T = np.asarray(sm.cam_from_world[a], np.float64)
-            e = np.asarray(sm.exposure[a], np.float64)
+        T, e, inside = _initial_pose(fr, submaps[k], ts)
+        if not inside:
             T_gap = _gap_init(fr, kf_sorted, kf_world, ts, world_from_submap[k])
             if T_gap is not None:
                 T = T_gap
         todo.setdefault(k, []).append((pos, T, e))
     n_total = sum(len(v) for v in todo.values())
-    done = 0
+    done = [0]
     t0 = time.time()
-    stats = []
+    refined: dict[int, tuple] = {}
+
+    def advance(n: int) -> None:
+        done[0] += n
+        if progress is not None:
+            progress(done[0], n_total)
+
+    reused = 0
     for k, items in sorted(todo.items()):
-        sm, G = submaps[k], world_from_submap[k]
+        sm = submaps[k]
+        inner = set(interior_frames(sm))
+        groups = [[c for c in items if frames[c[0]].index in inner], [c for c in items if frames[c[0]].index not in inner]]
+        given = (interior or {}).get(int(sm.index))
+        if given is not None and groups[0] and all(c[0] in given for c in groups[0]):
+            refined.update({c[0]: given[c[0]] for c in groups[0]})
+            reused += len(groups[0])
+            advance(len(groups[0]))
+            groups[0] = []
+        if not any(groups):
+            continue
         g = sm.gaussians.to(device) if settings.enabled else None
-        for s in range(0, len(items), max(settings.batch_size, 1)):
-            chunk = items[s:s + settings.batch_size]
-            T_init = np.stack([c[1] for c in chunk])
-            if settings.enabled:
-                imgs = np.stack([_load(load_image, frames[c[0]], sm.camera) for c in chunk])
-                expo = torch.as_tensor(np.stack([c[2] for c in chunk]))
-                T_ref, _, l0, l1 = refine_poses(g, sm.camera, torch.as_tensor(imgs), torch.as_tensor(T_init),
-                                                settings, expo)
-                T_sub = T_ref.cpu().numpy().astype(np.float64)
-                stats.append((l0.cpu().numpy(), l1.cpu().numpy()))
-            else:
-                T_sub = T_init
-            world = G.transform_cam_from_world(T_sub)
-            for (pos, _, _), Tw in zip(chunk, world):
-                out[pos] = Tw
-            done += len(chunk)
-            if progress is not None:
-                progress(done, n_total)
-    if stats:
-        l0 = np.concatenate([s[0] for s in stats])
-        l1 = np.concatenate([s[1] for s in stats])
-        log.info("tracked %d non-keyframes in %.1f s: photometric L1 %.4f -> %.4f (median)", n_total,
-                 time.time() - t0, float(np.median(l0)), float(np.median(l1)))
+        for group in groups:
+            refined.update(_refine_group(frames, load_image, sm, g, group, settings, advance))
+    for k, items in todo.items():
+        G = world_from_submap[k]
+        for pos, _, _ in items:
+            out[pos] = G.transform_cam_from_world(refined[pos][0][None])[0]
+    if settings.enabled and refined:
+        l0 = np.array([v[1] for v in refined.values()])
+        l1 = np.array([v[2] for v in refined.values()])
+        log.info("tracked %d non-keyframes in %.1f s (%d of them ahead, while the submaps were mapped): "
+                 "photometric L1 %.4f -> %.4f (median)", n_total, time.time() - t0, reused,
+                 float(np.median(l0)), float(np.median(l1)))
     return out
+
+
+class InteriorTracker:
+    """:func:`track_interior` of each finished submap on a background thread, while the other
+    windows are still being mapped (a GPU run: this process is otherwise only waiting for its
+    bundle adjustment workers). :meth:`results` is the ``interior`` argument of
+    :func:`track_frames`; a submap whose tracking failed is left out (tracked again there)."""
+
+    def __init__(self, frames: Sequence[Frame], load_image: Callable[[Frame], np.ndarray],
+                 settings: TrackingSettings, device: torch.device | str) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._args = (list(frames), load_image)
+        self.settings, self.device = settings, device
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="colmap-vggtgs-track")
+        self._futures: dict[int, object] = {}
+        self.busy_seconds = 0.0
+
+    def add(self, submap: SubmapResult) -> None:
+        def run():
+            t = time.perf_counter()
+            try:
+                return track_interior(*self._args, submap, self.settings, self.device)
+            finally:
+                self.busy_seconds += time.perf_counter() - t
+
+        if int(submap.index) not in self._futures:
+            self._futures[int(submap.index)] = self._pool.submit(run)
+
+    def results(self) -> dict[int, dict[int, tuple]]:
+        out = {}
+        for k, fut in self._futures.items():
+            try:
+                out[k] = fut.result()
+            except Exception as e:  # noqa: BLE001 - tracked again in track_frames
+                log.warning("tracking ahead of submap %d failed (%s); it is tracked after the alignment", k, e)
+        return out
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _fraction(frame: Frame, ia: int, ib: int, ts: Mapping[int, float]) -> float:

@@ -254,7 +254,8 @@ def main(argv: list[str] | None = None) -> int:
                      f"{device_mem.peak_mib:.0f} MiB ({device_mem.before_mib:.0f} MiB before the run)")
     for k, v in busy.items():
         what = {"frontend_task_total": "frontend threads", "ba_task_total": "BA workers",
-                "alignment_prefetch_task_total": "alignment thread"}.get(k, k)
+                "alignment_prefetch_task_total": "alignment thread",
+                "tracking_ahead_task_total": "tracking ahead (GPU)"}.get(k, k)
         lines.append(f"({what}: {v:.1f} s of work, overlapped with the stages above)")
     lines.append(f"full FPS {n_frames / wall:.3f} ({n_frames} frames / {wall:.1f} s, frame reading included)   "
                  f"backend FPS {n_frames / max(wall - frontend_s, 1e-9):.3f} (without {frontend_s:.1f} s of prior inference"

@@ -204,3 +204,38 @@ def test_track_frames_end_to_end(device):
     for i in range(13):
         r, t = pose_errors(out[i], world_gt[i])
         assert r < 0.5 and t < 0.01 * 1.3, (i, r, t)
+
+
+def test_interior_frames_tracked_ahead_give_the_same_poses():
+    """A submap's interior non-keyframes (strictly between its first and last keyframe) depend on
+    that submap alone: tracked ahead with track_interior (as a GPU run does while later windows
+    are mapped), track_frames returns bit for bit what it computes itself; the frames after the
+    last submap's last keyframe are tracked there."""
+    from colmap_vggtgs.render import render
+    from colmap_vggtgs.synthetic import make_sequence
+    from colmap_vggtgs.tracking import interior_frames, track_interior
+
+    seq = make_sequence(15, trajectory="orbit", supersample=2)
+    s0 = colored_submap(seq.images, seq.depth, seq.cam_from_world, seq.camera, [0, 4, 8], index=0)
+    s1 = colored_submap(seq.images, seq.depth, seq.cam_from_world, seq.camera, [8, 12], index=1, scale=0.7)
+    assert interior_frames(s0) == [1, 2, 3, 5, 6, 7] and interior_frames(s1) == [9, 10, 11]
+    G = [Sim3(), Sim3(1.3, np.eye(3), np.array([0.1, 0.0, 0.0]))]  # any: tracking is in the submap frame
+    T0 = seq.cam_from_world[0]
+    T_sub = np.stack([seq.cam_from_world[i] @ se3_inverse(T0) for i in range(15)])
+    with torch.no_grad():
+        targets = render(s0.gaussians, torch.as_tensor(T_sub, dtype=torch.float32),
+                         torch.as_tensor(seq.camera.params(), dtype=torch.float32),
+                         seq.camera.width, seq.camera.height).rgb.numpy()
+    frames = seq.frames()
+    load = lambda f: targets[f.index]  # noqa: E731
+    settings = TrackingSettings(iterations=6, batch_size=2)
+    plain = track_frames(frames, load, None, [s0, s1], G, settings)
+    ahead = {sm.index: track_interior(frames, load, sm, settings) for sm in (s0, s1)}
+    assert sorted(ahead[1]) == [9, 10, 11]
+    reused = track_frames(frames, load, None, [s0, s1], G, settings, interior=ahead)
+    np.testing.assert_array_equal(plain, reused)
+    # the poses came from `ahead`: altered there, they show in the output
+    ahead[0][2] = (np.eye(4), 0.0, 0.0)
+    moved = track_frames(frames, load, None, [s0, s1], G, settings, interior=ahead)
+    np.testing.assert_array_equal(moved[2], np.eye(4))
+    np.testing.assert_array_equal(np.delete(moved, 2, 0), np.delete(plain, 2, 0))
