@@ -323,7 +323,8 @@ def track_frames(frames: Sequence[Frame], load_image: Callable[[Frame], np.ndarr
     for k, items in sorted(todo.items()):
         sm = submaps[k]
         inner = set(interior_frames(sm))
-        groups = [[c for c in items if frames[c[0]].index in inner], [c for c in items if frames[c[0]].index not in inner]]
+        groups = [[c for c in items if frames[c[0]].index in inner],
+                  [c for c in items if frames[c[0]].index not in inner]]
         given = (interior or {}).get(int(sm.index))
         if given is not None and groups[0] and all(c[0] in given for c in groups[0]):
             refined.update({c[0]: given[c[0]] for c in groups[0]})
