@@ -289,3 +289,29 @@ def test_a_late_prior_holds_up_only_its_own_window(sequence_folder, tmp_path, mo
     assert started == sorted(started)
     np.testing.assert_array_equal(_traj(late), _traj(in_order))
     assert (late / "keyframes.tum").read_text() == (in_order / "keyframes.tum").read_text()
+
+
+@pytest.mark.gpu
+@pytest.mark.slow
+def test_a_gpu_run_tracks_ahead_and_starts_its_export_early(sequence_folder, tmp_path):
+    """On CUDA (BA worker processes) the driver tracks each finished submap's interior frames
+    while the others are mapped and starts the undistortion before the alignment; the run is
+    complete and as accurate as the CPU one's bound (3 % of the extent)."""
+    import re
+
+    from colmap_vggtgs.eval.evaluate import evaluate
+    from colmap_vggtgs.frontend.synthetic import GroundTruthFrontend
+    from colmap_vggtgs.pipeline import reconstruct
+
+    seq, images = sequence_folder
+    out = tmp_path / "out"
+    settings = runner.settings().merged({"device": "cuda", "ba": {"processes": 2}, "export": {"undistorted": True}})
+    reconstruct(images, out, settings, progress=False, frontend=GroundTruthFrontend(seq, runner.PERTURB))
+    assert (out / "COMPLETE").exists() and (out / "undistorted" / "sparse" / "0" / "cameras.bin").exists()
+    log = (out / "run.log").read_text()
+    m = re.search(r"tracked (\d+) non-keyframes in [\d.]+ s \((\d+) of them ahead", log)
+    assert m and int(m.group(2)) > 0, "no frame was tracked ahead"
+    state = json.loads((out / "run.json").read_text())
+    assert "export_start" in state["timings"]
+    metrics = evaluate(out, images / "groundtruth.txt", echo=False)
+    assert metrics["ate_rmse_m"] < 0.03 * metrics["gt_extent_m"], metrics
