@@ -343,9 +343,9 @@ def track_frames(frames: Sequence[Frame], load_image: Callable[[Frame], np.ndarr
     if settings.enabled and refined:
         l0 = np.array([v[1] for v in refined.values()])
         l1 = np.array([v[2] for v in refined.values()])
-        log.info("tracked %d non-keyframes in %.1f s (%d of them ahead, while the submaps were mapped): "
-                 "photometric L1 %.4f -> %.4f (median)", n_total, time.time() - t0, reused,
-                 float(np.median(l0)), float(np.median(l1)))
+        ahead = f" ({reused} of them ahead, while the submaps were mapped)" if reused else ""
+        log.info("tracked %d non-keyframes in %.1f s%s: photometric L1 %.4f -> %.4f (median)", n_total,
+                 time.time() - t0, ahead, float(np.median(l0)), float(np.median(l1)))
     return out
 
 
