@@ -336,10 +336,9 @@ def track_frames(frames: Sequence[Frame], load_image: Callable[[Frame], np.ndarr
         g = sm.gaussians.to(device) if settings.enabled else None
         for group in groups:
             refined.update(_refine_group(frames, load_image, sm, g, group, settings, advance))
-    for k, items in todo.items():
-        G = world_from_submap[k]
-        for pos, _, _ in items:
-            out[pos] = G.transform_cam_from_world(refined[pos][0][None])[0]
+    for k, items in todo.items():  # into the world frame, a submap at a time
+        pos = [c[0] for c in items]
+        out[pos] = world_from_submap[k].transform_cam_from_world(np.stack([refined[p][0] for p in pos]))
     if settings.enabled and refined:
         l0 = np.array([v[1] for v in refined.values()])
         l1 = np.array([v[2] for v in refined.values()])
