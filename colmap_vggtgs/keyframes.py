@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import logging
 import time
-from typing import Callable, Optional, Sequence
+from typing import Callable, Iterator, Optional, Sequence
 
 import cv2
 import numpy as np
@@ -122,6 +122,14 @@ def select_keyframes(frames: Sequence[Frame], load_image: Callable[[Frame], np.n
     Returns:
         Sorted positions into ``frames`` of the keyframes (the first is always 0).
     """
+    return list(iter_keyframes(frames, load_image, settings, progress))
+
+
+def iter_keyframes(frames: Sequence[Frame], load_image: Callable[[Frame], np.ndarray],
+                   settings: KeyframeSettings, progress: Optional[ProgressFn] = None) -> Iterator[int]:
+    """:func:`select_keyframes`, each keyframe yielded as soon as it is chosen (the last-frame
+    rule's keyframe, if any, once every frame is read), so that the windows it completes can
+    start while the rest of the sequence is read."""
     n_frames = len(frames)
     if n_frames == 0:
         raise InputError("keyframe selection needs at least one frame, got none")
@@ -133,6 +141,7 @@ def select_keyframes(frames: Sequence[Frame], load_image: Callable[[Frame], np.n
     to_ref = back * ref_scale
     n_key_corners = tracker.set_keyframe(gray)
     keyframes = [0]
+    yield 0
     last_disp, last_n = 0.0, n_key_corners
     for i in range(1, n_frames):
         gray, b = to_tracking_gray(load_image(frames[i]), s.track_width)
@@ -144,6 +153,7 @@ def select_keyframes(frames: Sequence[Frame], load_image: Callable[[Frame], np.n
             pts = tracker.detect(gray)
             if len(pts) >= s.min_tracks:
                 keyframes.append(i)
+                yield i
                 n_key_corners = tracker.set_keyframe(gray, pts)
                 last_disp, last_n = 0.0, n_key_corners
             else:
@@ -156,6 +166,7 @@ def select_keyframes(frames: Sequence[Frame], load_image: Callable[[Frame], np.n
                 logger.debug("frame %d: keyframe (%d valid tracks, mean l1 displacement %.1f px)",
                              i, n, disp)
                 keyframes.append(i)
+                yield i
                 n_key_corners = tracker.set_keyframe(gray)
                 last_disp, last_n = 0.0, n_key_corners
         if progress is not None:
@@ -164,9 +175,9 @@ def select_keyframes(frames: Sequence[Frame], load_image: Callable[[Frame], np.n
     if (keyframes[-1] != last and n_key_corners >= s.min_tracks
             and (last_disp >= s.last_frame_fraction * s.tau_disp or last_n < s.min_tracks)):
         keyframes.append(last)
+        yield last
     logger.info("keyframes: %d of %d frames (tau_disp=%.1f px at width %d) in %.1f s",
                 len(keyframes), n_frames, s.tau_disp, s.reference_width, time.perf_counter() - t0)
-    return keyframes
 
 
 def select_keyframes_from_images(images: np.ndarray, settings: KeyframeSettings,

@@ -96,7 +96,7 @@ def adapt_settings_for_cpu(settings: Settings, user_keys: set[tuple[str, str]]) 
 class _Progress:
     """A tqdm bar that stages call as ``update(n)`` (increment) or ``update(done, total)``."""
 
-    def __init__(self, enabled: bool, total: int, desc: str):
+    def __init__(self, enabled: bool, total: Optional[int], desc: str):
         import sys
 
         from tqdm import tqdm
@@ -121,7 +121,7 @@ class _Progress:
         self.bar.close()
 
 
-def _progress(enabled: bool, total: int, desc: str) -> _Progress:
+def _progress(enabled: bool, total: Optional[int], desc: str) -> _Progress:
     return _Progress(enabled, total, desc)
 
 
@@ -144,6 +144,7 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
     executor = None  # local BA worker processes (ba.processes), shut down when the run ends
     started = None  # finalize.ExportStart of a GPU run: the export's first part, begun after the BA
     tracker = None  # tracking.InteriorTracker of a GPU run: tracking during the submap stage
+    feed = None  # submaps.WindowFeed: the windows, possibly while keyframes are still selected
     state = runfolder.prepare(out_dir, input_path, overwrite=overwrite, resume=resume)
     file_handler = _attach_run_log(out_dir)
     try:
@@ -186,31 +187,20 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         log.info("%d frames from %s at working resolution %dx%d", len(frames), input_path, *source.size)
 
         # 2. keyframes and windows ---------------------------------------------------------
-        from .keyframes import select_keyframes
-        from .submaps import make_windows
+        from .submaps import WindowFeed
 
         kf_path = out_dir / "keyframes.json"
         kf_state = _load_json(kf_path) if resume else None
         if kf_state and kf_state.get("num_frames") == len(frames):
-            keyframes, windows = kf_state["keyframes"], kf_state["windows"]
-            log.info("resume: %d keyframes and %d windows from %s", len(keyframes), len(windows), kf_path)
+            feed = WindowFeed(kf_state["windows"])
+            feed.keyframes = kf_state["keyframes"]
+            log.info("resume: %d keyframes and %d windows from %s", len(feed.keyframes), feed.total, kf_path)
         else:
-            with timer.stage("keyframes"):
-                loader = source.sequential_loader(frames)  # decodes the next frames meanwhile
-                try:
-                    with _progress(progress, len(frames), "keyframes") as bar:
-                        keyframes = select_keyframes(frames, loader, settings.keyframes, progress=bar.update)
-                finally:
-                    loader.close()
-            if len(keyframes) < 2:
-                raise InputError(f"fewer than two usable keyframes ({len(keyframes)}) in {len(frames)} frames: "
-                                 "the camera must move; give more frames or a video with motion")
-            windows = make_windows(keyframes, settings.windows)
-            runfolder.write_json_atomic(kf_path, {"num_frames": len(frames), "keyframes": keyframes,
-                                                  "windows": windows})
-        log.info("%d keyframes in %d windows", len(keyframes), len(windows))
-        runfolder.update_state(out_dir, stage="submaps", num_frames=len(frames), num_keyframes=len(keyframes),
-                               num_windows=len(windows))
+            with timer.stage("keyframes"):  # streamed: until the first window is known
+                feed = _select_keyframes(frames, source, settings, out_dir, progress,
+                                         stream=source.kind != "video" and settings.frontend.overlap)
+                feed.get(0)
+        runfolder.update_state(out_dir, stage="submaps", num_frames=len(frames))
 
         if warm is not None and executor is None:
             warm.join(timer)  # what is left of it after frames and keyframes
@@ -226,13 +216,17 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
 
             tracker = InteriorTracker(frames, source.load, settings.tracking, device)
         try:
-            submaps, events, frontend_name = _run_submaps(frames, source, windows, settings, device, out_dir,
+            submaps, events, frontend_name = _run_submaps(frames, source, feed, settings, device, out_dir,
                                                           resume, progress, timer, workers=workers,
                                                           ray_address=ray_address, frontend=frontend,
                                                           prefetch=prefetch, executor=executor,
                                                           on_first_wait=warm.start if warm is not None else None,
                                                           tracker=tracker)
             frontend_name = frontend_name or state.get("frontend", "")
+            feed.join()
+            if feed.busy_seconds:
+                timer.timings["keyframes_task_total"] = feed.busy_seconds
+            runfolder.update_state(out_dir, num_keyframes=len(feed.keyframes), num_windows=feed.total)
             if not submaps:
                 raise OptimizationError("no window could be reconstructed (see run.log): "
                                         "the frontend failed on every window")
@@ -286,6 +280,8 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
 
         return RunResult(out_dir, summary, format_summary_table(summary))
     finally:
+        if feed is not None:
+            feed.close()
         if tracker is not None:
             tracker.close()
         if started is not None:
@@ -297,6 +293,39 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
 
 
 # ---------------------------------------------------------------------------------------------
+def _select_keyframes(frames, source, settings: Settings, out_dir: Path, progress: bool, stream: bool):
+    """Keyframe selection as a ``submaps.WindowFeed``: on a thread when ``stream`` (the first
+    windows' priors start while the rest of the sequence is read), else here, in full.
+    ``OUT/keyframes.json`` is written once every frame is read."""
+    from .keyframes import iter_keyframes
+    from .submaps import WindowFeed, make_windows
+
+    def keyframes():
+        loader = source.sequential_loader(frames)  # decodes the next frames meanwhile
+        try:
+            with _progress(progress, len(frames), "keyframes") as bar:
+                yield from iter_keyframes(frames, loader, settings.keyframes, progress=bar.update)
+        finally:
+            loader.close()
+
+    def on_done(keyframes: list[int], windows: list[list[int]]) -> None:
+        if len(keyframes) < 2:
+            raise InputError(f"fewer than two usable keyframes ({len(keyframes)}) in {len(frames)} frames: "
+                             "the camera must move; give more frames or a video with motion")
+        runfolder.write_json_atomic(out_dir / "keyframes.json", {"num_frames": len(frames), "keyframes": keyframes,
+                                                                  "windows": windows})
+        log.info("%d keyframes in %d windows", len(keyframes), len(windows))
+
+    if stream:
+        return WindowFeed.start(keyframes, settings.windows, on_done)
+    kf = list(keyframes())
+    windows = make_windows(kf, settings.windows)
+    on_done(kf, windows)
+    feed = WindowFeed(windows)
+    feed.keyframes = kf
+    return feed
+
+
 def _attach_run_log(out_dir: Path) -> logging.Handler:
     h = logging.FileHandler(out_dir / "run.log", mode="a", encoding="utf-8")
     h.setLevel(logging.DEBUG)
@@ -358,18 +387,20 @@ class _WarmUp:
             self._joined = True
 
 
-def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: Path, resume: bool,
+def _run_submaps(frames, source, feed, settings: Settings, device, out_dir: Path, resume: bool,
                  progress: bool, timer: _Timer, workers: int = 1, ray_address=None, frontend=None,
                  prefetch=None, executor=None, on_first_wait: Optional[Callable[[], None]] = None,
                  tracker=None):
     """Priors on the driver, bundle adjustment through an executor (in process; local worker
     processes, ``executor``, a ``distributed.LocalProcessExecutor`` started by the caller; or
     Ray tasks with ``workers > 1`` / ``ray_address``: the frontend of window i+1 runs while the
-    BA of window i does). Finished submaps come back as ``distributed.StoredSubmap``s: their
+    BA of window i does). ``feed`` (a ``submaps.WindowFeed``) gives the windows, possibly
+    while keyframes are still being selected. Finished submaps come back as ``distributed.StoredSubmap``s: their
     Gaussians and depth stay in ``OUT/submaps/NNN`` until a later stage reads them.
     ``prefetch`` (an ``AlignmentPrefetch``) is told every window's images and outcome, and
     ``tracker`` (a ``tracking.InteriorTracker``) is given every finished submap;
-    ``on_first_wait`` is called once, when this thread first waits for a prior."""
+    ``on_first_wait`` is called once, when this thread first waits for a prior after the
+    keyframe selection ended."""
     from . import distributed
     from .frontend import make_frontend
     from .mapping.store import load_submap
@@ -384,7 +415,8 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
     worker_peaks: dict[str, float] = {}
     if not executor.in_process:
         log.info("bundle adjustment on %s", executor.describe())
-    overall = _progress(progress and not executor.in_process, len(windows), "BA tasks")
+    overall = _progress(progress and not executor.in_process, feed.total, "BA tasks")
+    expected = False  # told prefetch how many windows there are
 
     def collect(out: "distributed.BAOutcome") -> None:
         wi = out.index
@@ -418,24 +450,49 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
             tracker.add(done[wi])
         runfolder.update_state(out_dir, submaps_done=len(done), last_window=wi)
 
-    if prefetch is not None:
-        prefetch.expect(len(windows))
-    todo = []  # windows to compute, in order
-    for wi in range(len(windows)):
+    def note_total() -> None:
+        nonlocal expected
+        if not expected and feed.total is not None:
+            expected = True
+            overall.update(overall.bar.n, feed.total)
+            if prefetch is not None:
+                prefetch.expect(feed.total)
+
+    def resumed(wi: int) -> bool:
+        """Whether window ``wi``'s submap was loaded from an earlier run (``resume``)."""
         folder = sub_root / f"{wi:03d}"
-        if resume and folder.is_dir():
-            try:
-                done[wi] = cache.stored(load_submap(folder), folder)
-                if prefetch is not None:
-                    prefetch.resolve(wi, done[wi])
-                if tracker is not None:
-                    tracker.add(done[wi])
-                log.info("resume: submap %d loaded from %s", wi, folder)
-                overall.update(1)
-                continue
-            except Exception as e:  # a damaged folder is recomputed, not fatal
-                log.warning("submap %d in %s could not be loaded (%s); recomputing it", wi, folder, e)
-        todo.append(wi)
+        if not (resume and folder.is_dir()):
+            return False
+        try:
+            done[wi] = cache.stored(load_submap(folder), folder)
+        except Exception as e:  # a damaged folder is recomputed, not fatal
+            log.warning("submap %d in %s could not be loaded (%s); recomputing it", wi, folder, e)
+            return False
+        if prefetch is not None:
+            prefetch.resolve(wi, done[wi])
+        if tracker is not None:
+            tracker.add(done[wi])
+        log.info("resume: submap %d loaded from %s", wi, folder)
+        overall.update(1)
+        return True
+
+    next_window = 0  # the first window not yet taken from the feed
+    NOT_YET = -1
+
+    def take(block: bool) -> Optional[int]:
+        """The next window to compute: its index, None when there is none left, or NOT_YET
+        when it is not known yet and ``block`` is false."""
+        nonlocal next_window
+        while True:
+            if not block and not feed.ready(next_window):
+                return NOT_YET
+            window = feed.get(next_window)
+            note_total()
+            if window is None:
+                return None
+            wi, next_window = next_window, next_window + 1
+            if not resumed(wi):
+                return wi
 
     # Frontends with ``submit`` (the COLMAP frontend: CPU work) compute the priors of the next
     # windows on their own threads while this thread runs the BA; ``ahead`` bounds the
@@ -443,15 +500,37 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
     # ready (a window whose SfM retries its mapping holds up only itself); every result is
     # the same in any order (each BA is seeded by its window, the frontend keeps window order).
     queue: deque = deque()
-    upcoming = iter(todo)
     ahead = 1
 
+    def start_frontend() -> None:
+        nonlocal frontend, ahead
+        if frontend is None:
+            with timer.stage("frontend_init"):
+                frontend = make_frontend(settings.frontend, device)
+            log.info("frontend: %s", frontend.name)
+            runfolder.update_state(out_dir, frontend=frontend.name)
+        if settings.frontend.overlap and callable(getattr(frontend, "submit", None)):
+            if not executor.in_process and hasattr(frontend, "reserved_cores"):
+                frontend.reserved_cores = executor.slots  # BA workers, one busy core each
+            workers = max(1, int(getattr(frontend, "workers", 1)))
+            ahead = workers + 1
+            log.info("frontend: up to %d window(s) at a time, ahead of the bundle adjustment", workers)
+
+    started = False
+
     def fill() -> None:
+        """Take windows from the feed (waiting for one only when none is queued), load their
+        images and submit them to the frontend, up to ``ahead`` at a time."""
+        nonlocal started
         while len(queue) < ahead:
-            wi = next(upcoming, None)
-            if wi is None:
+            wi = take(block=not queue)
+            if wi is None or wi == NOT_YET:
                 return
-            wframes = [frames[i] for i in windows[wi]]
+            if not started:
+                start_frontend()
+                started = True
+            window = feed.get(wi)
+            wframes = [frames[i] for i in window]
             with timer.stage("load_images"):
                 images = source.load_many(wframes)
             if prefetch is not None:
@@ -460,29 +539,25 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
             queue.append((wi, wframes, images, fut))
 
     try:
-        if todo and frontend is None:
-            with timer.stage("frontend_init"):
-                frontend = make_frontend(settings.frontend, device)
-            log.info("frontend: %s", frontend.name)
-            runfolder.update_state(out_dir, frontend=frontend.name)
-        if todo and settings.frontend.overlap and callable(getattr(frontend, "submit", None)):
-            if not executor.in_process and hasattr(frontend, "reserved_cores"):
-                frontend.reserved_cores = executor.slots  # BA workers, one busy core each
-            workers = max(1, int(getattr(frontend, "workers", 1)))
-            ahead = workers + 1
-            log.info("frontend: up to %d window(s) at a time, ahead of the bundle adjustment", workers)
         while True:
             fill()
             if not queue:
                 break
-            if on_first_wait is not None:
+            if on_first_wait is not None and feed.done:  # not beside the keyframe selection
                 on_first_wait()
                 on_first_wait = None
             with timer.stage("frontend"):  # with submit: the wait for the first prior ready
-                wi, wframes, images, fut = queue.popleft() if ahead == 1 else _first_ready(queue)
-            window = windows[wi]
+                if ahead == 1:
+                    entry = queue.popleft()
+                else:  # a prior, or (while the queue has room) the next window of the feed
+                    wake = feed.changed(next_window) if len(queue) < ahead and not feed.done else None
+                    entry = _first_ready(queue, wake)
+            if entry is None:
+                continue
+            (wi, wframes, images, fut), entry = entry, None
+            window = feed.get(wi)
             folder = sub_root / f"{wi:03d}"
-            log.info("window %d/%d: %d keyframes (frames %d..%d)", wi + 1, len(windows), len(window),
+            log.info("window %d/%s: %d keyframes (frames %d..%d)", wi + 1, feed.total or "?", len(window),
                      window[0], window[-1])
             try:
                 with timer.stage("frontend"):
@@ -511,7 +586,7 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
                                     folder=str(folder), device=str(device))
             with timer.stage("ba"):
                 with _progress(progress and executor.in_process, settings.ba.iterations,
-                               f"BA {wi + 1}/{len(windows)}") as bar:
+                               f"BA {wi + 1}/{feed.total or '?'}") as bar:
                     executor.submit(distributed.run_ba_job, job, progress=bar.update)
             del prior, job
             while executor.in_process and executor.pending():
@@ -539,15 +614,17 @@ def _run_submaps(frames, source, windows, settings: Settings, device, out_dir: P
     return submaps, events, (frontend.name if frontend is not None else None)
 
 
-def _first_ready(queue: deque):
+def _first_ready(queue: deque, wake=None):
     """Remove and return the entry of ``queue`` (``(window, frames, images, future)``) whose
-    future finished first, waiting for one; the earliest window among those already done."""
+    future finished first, waiting for one; the earliest window among those already done.
+    None when the future ``wake`` completed first (nothing is removed)."""
     from concurrent.futures import FIRST_COMPLETED, wait
 
     if not any(e[3].done() for e in queue):
-        wait([e[3] for e in queue], return_when=FIRST_COMPLETED)
-    entry = next(e for e in queue if e[3].done())
-    queue.remove(entry)
+        wait([e[3] for e in queue] + ([wake] if wake is not None else []), return_when=FIRST_COMPLETED)
+    entry = next((e for e in queue if e[3].done()), None)
+    if entry is not None:
+        queue.remove(entry)
     return entry
 
 

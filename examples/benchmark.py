@@ -255,7 +255,8 @@ def main(argv: list[str] | None = None) -> int:
     for k, v in busy.items():
         what = {"frontend_task_total": "frontend threads", "ba_task_total": "BA workers",
                 "alignment_prefetch_task_total": "alignment thread",
-                "tracking_ahead_task_total": "tracking ahead (GPU)"}.get(k, k)
+                "tracking_ahead_task_total": "tracking ahead (GPU)",
+                "keyframes_task_total": "keyframe selection, beside the first windows"}.get(k, k)
         lines.append(f"({what}: {v:.1f} s of work, overlapped with the stages above)")
     lines.append(f"full FPS {n_frames / wall:.3f} ({n_frames} frames / {wall:.1f} s, frame reading included)   "
                  f"backend FPS {n_frames / max(wall - frontend_s, 1e-9):.3f} (without {frontend_s:.1f} s of prior inference"

@@ -11,7 +11,7 @@ import pytest
 from colmap_vggtgs.config import KeyframeSettings, WindowSettings
 from colmap_vggtgs.errors import InputError
 from colmap_vggtgs.keyframes import select_keyframes, select_keyframes_from_images
-from colmap_vggtgs.submaps import make_windows
+from colmap_vggtgs.submaps import WindowFeed, make_windows, stream_windows
 
 
 def _texture(height: int, width: int, seed: int = 0) -> np.ndarray:
@@ -153,3 +153,75 @@ def test_windows_other_size_and_errors():
         make_windows([], WindowSettings())
     with pytest.raises(InputError):
         make_windows([3, 2], WindowSettings())
+
+
+@pytest.mark.parametrize("size,tail", [(24, 3), (4, 2), (5, 1), (2, 1), (3, 3)])
+def test_streamed_windows_are_make_windows_and_come_as_soon_as_final(size, tail):
+    """stream_windows gives make_windows' windows for any keyframe count, each one once no
+    later keyframe can change it: window k (ending at position e_k = S + O + k S) after
+    e_k + T keyframes were read, not at the end of the sequence."""
+    st = WindowSettings(size=size, min_tail=tail)
+    rng = np.random.default_rng(size * 10 + tail)
+    for count in range(1, 90):
+        kf = sorted(int(x) for x in rng.choice(500, count, replace=False))
+        read = []
+
+        def source():
+            for k in kf:
+                read.append(k)
+                yield k
+
+        got, read_when = [], []
+        for w in stream_windows(source(), st):
+            got.append(w)
+            read_when.append(len(read))
+        full = make_windows(kf, st)
+        assert got == full, count
+        for k, n in enumerate(read_when):
+            final_at = st.size + st.overlap + k * st.size + st.min_tail
+            assert n == (final_at if final_at <= count else count), (count, k, n)
+    with pytest.raises(InputError):
+        list(stream_windows([3, 2], WindowSettings()))
+
+
+def test_window_feed_hands_out_windows_while_the_selection_runs():
+    """A WindowFeed gives window 0 while its keyframe source is still held, then the rest;
+    on_done sees every keyframe; an error of the source reaches the consumer after the
+    windows found before it."""
+    import threading
+
+    st = WindowSettings(size=2, min_tail=1)
+    release = threading.Event()
+
+    def keyframes():
+        yield from range(4)  # window 0 ([0, 1, 2]) is final after 4 keyframes
+        assert release.wait(10)
+        yield from range(4, 9)
+
+    seen = {}
+    feed = WindowFeed.start(keyframes, st, on_done=lambda kf, w: seen.update(kf=kf, windows=w))
+    assert feed.get(0) == [0, 1, 2]
+    assert not feed.done and feed.total is None and not feed.ready(1)
+    wake = feed.changed(1)
+    assert not wake.done()
+    release.set()
+    wake.result(timeout=10)
+    assert feed.get(1) == [2, 3, 4]
+    assert feed.get(4) is None
+    feed.join()
+    assert feed.total == 4 and feed.keyframes == list(range(9))
+    assert seen["windows"] == make_windows(list(range(9)), st) == [feed.get(i) for i in range(4)]
+    assert feed.changed(9).done()
+
+    def failing():
+        yield from range(5)
+        raise InputError("frame 5 has another size")
+
+    bad = WindowFeed.start(failing, st)
+    assert bad.get(0) == [0, 1, 2]
+    with pytest.raises(InputError, match="another size"):
+        bad.get(1)
+    with pytest.raises(InputError):
+        bad.join()
+    known = WindowFeed([[0, 1, 2], [2, 3]])
+    assert known.done and known.total == 2 and known.get(2) is None

@@ -291,6 +291,69 @@ def test_a_late_prior_holds_up_only_its_own_window(sequence_folder, tmp_path, mo
     assert (late / "keyframes.tum").read_text() == (in_order / "keyframes.tum").read_text()
 
 
+@pytest.mark.slow
+def test_the_first_windows_start_while_keyframes_are_still_selected(sequence_folder, tmp_path, monkeypatch):
+    """On an image folder, window 0's prior is submitted while keyframe selection still reads
+    the sequence (it is held until then), and the run is the one with the windows computed
+    after the selection (frame for frame, bit for bit)."""
+    import threading
+
+    from colmap_vggtgs import keyframes as keyframes_module
+    from colmap_vggtgs import pipeline
+    from colmap_vggtgs.frontend.synthetic import GroundTruthFrontend
+
+    seq, images = sequence_folder
+    gt = GroundTruthFrontend(seq, runner.PERTURB)
+    cheap = runner.settings().merged({"windows": {"size": 2, "min_tail": 1}, "ba": {"iterations": 8, "densify_from": 100},
+                                      "tracking": {"iterations": 2}})
+    first_submitted = threading.Event()
+    held: list[bool] = []  # per run: whether window 0 was submitted while the selection was held
+    real_iter = keyframes_module.iter_keyframes
+
+    def held_selection(frames, load, settings, progress=None):
+        for n, k in enumerate(real_iter(frames, load, settings, progress), 1):
+            yield k
+            if n == 4:  # window 0 (2 + 1 keyframes, tail 1) is final now; hold until it is submitted
+                held.append(first_submitted.wait(timeout=10))
+
+    monkeypatch.setattr(keyframes_module, "iter_keyframes", held_selection)
+
+    class Recording:
+        name = "synthetic"
+        workers = 2
+
+        def __init__(self) -> None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self.pool = ThreadPoolExecutor(self.workers)
+
+        def infer(self, frames, imgs):
+            return gt.infer(frames, imgs)
+
+        def submit(self, frames, imgs):
+            first_submitted.set()
+            return self.pool.submit(gt.infer, frames, imgs)
+
+        def close(self) -> None:
+            self.pool.shutdown(wait=True)
+
+    streamed, after = tmp_path / "streamed", tmp_path / "after"
+    pipeline.reconstruct(images, streamed, cheap, progress=False, frontend=Recording())
+    assert held == [True]
+    kf_state = json.loads((streamed / "keyframes.json").read_text())
+    assert len(kf_state["windows"]) >= 3, "the sequence must have at least three windows for this test"
+    assert json.loads((streamed / "run.json").read_text())["num_windows"] == len(kf_state["windows"])
+
+    first_submitted.clear()
+    real_select = pipeline._select_keyframes
+    monkeypatch.setattr(pipeline, "_select_keyframes", lambda *a, stream: real_select(*a, stream=False))
+    pipeline.reconstruct(images, after, cheap, progress=False, frontend=Recording())
+    assert held == [True, False]  # this run selected every keyframe first (held 10 s)
+    assert json.loads((after / "keyframes.json").read_text()) == kf_state
+    np.testing.assert_array_equal(_traj(streamed), _traj(after))
+    assert (streamed / "keyframes.tum").read_text() == (after / "keyframes.tum").read_text()
+
+
 @pytest.mark.gpu
 @pytest.mark.slow
 def test_a_gpu_run_tracks_ahead_and_starts_its_export_early(sequence_folder, tmp_path):
