@@ -113,7 +113,8 @@ class WindowFeed:
     def start(cls, keyframes: Callable[[], Iterable[int]], settings: WindowSettings,
               on_done: Optional[Callable[[list[int], list[list[int]]], None]] = None) -> "WindowFeed":
         """Run ``keyframes()`` on a thread and hand out its windows as they become final;
-        ``on_done(keyframes, windows)`` runs on that thread once the sequence is read."""
+        ``on_done(keyframes, windows)`` runs on that thread once the sequence is read, before
+        the windows settled only by its end are given out (an error it raises ends the feed)."""
         feed = cls()
         feed._thread = threading.Thread(target=feed._run, args=(keyframes, settings, on_done),
                                         name="keyframes", daemon=True)
@@ -123,6 +124,7 @@ class WindowFeed:
     def _run(self, keyframes, settings, on_done) -> None:
         t0 = time.perf_counter()
         found: list[int] = []
+        read_all = []  # set once the selection has read every frame
 
         def record():
             for k in keyframes():
@@ -130,13 +132,20 @@ class WindowFeed:
                     raise InputError("keyframe selection stopped")
                 found.append(int(k))
                 yield k
+            read_all.append(True)
 
         try:
+            last: list[list[int]] = []  # the windows settled by the end of the sequence
             for window in stream_windows(record(), settings):
-                self._publish(window)
+                if read_all:
+                    last.append(window)
+                else:
+                    self._publish(window)
             self.keyframes = found
-            if on_done is not None:
-                on_done(found, list(self._windows))
+            if on_done is not None:  # it may reject the sequence: then no more windows are given
+                on_done(found, self._windows + last)
+            for window in last:
+                self._publish(window)
         except BaseException as e:  # handed to the consumer
             self._error = e
         finally:

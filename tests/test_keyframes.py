@@ -223,5 +223,12 @@ def test_window_feed_hands_out_windows_while_the_selection_runs():
         bad.get(1)
     with pytest.raises(InputError):
         bad.join()
+    def reject(kf, windows):
+        raise InputError(f"fewer than two usable keyframes ({len(kf)})")
+
+    short = WindowFeed.start(lambda: iter([0]), st, on_done=reject)  # its one window comes at the end
+    with pytest.raises(InputError, match="fewer than two"):
+        short.get(0)
+    assert short.done and short.total is None
     known = WindowFeed([[0, 1, 2], [2, 3]])
     assert known.done and known.total == 2 and known.get(2) is None
