@@ -228,13 +228,52 @@ def test_failed_window_is_reported_and_the_run_goes_on(sequence_folder, tmp_path
     assert "frontend failed" in (out / "run.log").read_text()
 
 
+def _small_windows():
+    """Cheap settings with windows of 2 new keyframes (tail 1): several windows on the sequence."""
+    return runner.settings().merged({"windows": {"size": 2, "min_tail": 1}, "ba": {"iterations": 8, "densify_from": 100},
+                                     "tracking": {"iterations": 2}})
+
+
+class _ThreadedFrontend:
+    """A frontend with ``submit`` (priors computed ahead on ``workers`` threads, as the COLMAP
+    frontend does) that gives ``gt``'s priors; ``on_submit()`` runs at each submission and
+    ``before_prior(k)`` on the pool thread before the k-th submitted window's prior."""
+
+    name = "synthetic"
+
+    def __init__(self, gt, workers: int, on_submit=None, before_prior=None) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.gt, self.workers = gt, workers
+        self.on_submit, self.before_prior = on_submit, before_prior
+        self.pool = ThreadPoolExecutor(workers)
+        self.submitted = 0
+
+    def infer(self, frames, imgs):
+        return self.gt.infer(frames, imgs)
+
+    def submit(self, frames, imgs):
+        k, self.submitted = self.submitted, self.submitted + 1
+        if self.on_submit is not None:
+            self.on_submit()
+
+        def prior():
+            if self.before_prior is not None:
+                self.before_prior(k)
+            return self.gt.infer(frames, imgs)
+
+        return self.pool.submit(prior)
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True)
+
+
 @pytest.mark.slow
 def test_a_late_prior_holds_up_only_its_own_window(sequence_folder, tmp_path, monkeypatch):
     """With priors computed ahead (a frontend with ``submit``), each window's BA starts when its
     prior is ready: window 1's prior, held back until window 2's BA has started, delays no other
     window. The model is the one of priors taken in window order (frame for frame, bit for bit)."""
     import threading
-    from concurrent.futures import ThreadPoolExecutor
 
     from colmap_vggtgs import distributed
     from colmap_vggtgs.frontend.synthetic import GroundTruthFrontend
@@ -254,34 +293,13 @@ def test_a_late_prior_holds_up_only_its_own_window(sequence_folder, tmp_path, mo
 
     monkeypatch.setattr(distributed, "run_ba_job", recording_job)
 
-    class SlowSecondWindow:
-        name = "synthetic"
-        workers = 3
+    def hold_window_1(k: int) -> None:
+        if k == 1:  # in window order this wait would time out: window 2 waits for window 1
+            window_2_started.wait(timeout=20)
 
-        def __init__(self) -> None:
-            self.pool = ThreadPoolExecutor(self.workers)
-            self.submitted = 0
-
-        def infer(self, frames, imgs):
-            return gt.infer(frames, imgs)
-
-        def submit(self, frames, imgs):
-            k, self.submitted = self.submitted, self.submitted + 1
-
-            def prior():
-                if k == 1:  # in window order this wait would time out: window 2 waits for window 1
-                    window_2_started.wait(timeout=20)
-                return gt.infer(frames, imgs)
-
-            return self.pool.submit(prior)
-
-        def close(self) -> None:
-            self.pool.shutdown(wait=True)
-
-    cheap = runner.settings().merged({"windows": {"size": 2, "min_tail": 1}, "ba": {"iterations": 8, "densify_from": 100},
-                                      "tracking": {"iterations": 2}})
+    cheap = _small_windows()
     late, in_order = tmp_path / "late", tmp_path / "in_order"
-    reconstruct(images, late, cheap, progress=False, frontend=SlowSecondWindow())
+    reconstruct(images, late, cheap, progress=False, frontend=_ThreadedFrontend(gt, 3, before_prior=hold_window_1))
     assert len(started) >= 3, "the sequence must have at least three windows for this test"
     assert started.index(2) < started.index(1), f"BA start order {started}"
     started.clear()
@@ -304,8 +322,7 @@ def test_the_first_windows_start_while_keyframes_are_still_selected(sequence_fol
 
     seq, images = sequence_folder
     gt = GroundTruthFrontend(seq, runner.PERTURB)
-    cheap = runner.settings().merged({"windows": {"size": 2, "min_tail": 1}, "ba": {"iterations": 8, "densify_from": 100},
-                                      "tracking": {"iterations": 2}})
+    cheap = _small_windows()
     first_submitted = threading.Event()
     held: list[bool] = []  # per run: whether window 0 was submitted while the selection was held
     real_iter = keyframes_module.iter_keyframes
@@ -318,27 +335,8 @@ def test_the_first_windows_start_while_keyframes_are_still_selected(sequence_fol
 
     monkeypatch.setattr(keyframes_module, "iter_keyframes", held_selection)
 
-    class Recording:
-        name = "synthetic"
-        workers = 2
-
-        def __init__(self) -> None:
-            from concurrent.futures import ThreadPoolExecutor
-
-            self.pool = ThreadPoolExecutor(self.workers)
-
-        def infer(self, frames, imgs):
-            return gt.infer(frames, imgs)
-
-        def submit(self, frames, imgs):
-            first_submitted.set()
-            return self.pool.submit(gt.infer, frames, imgs)
-
-        def close(self) -> None:
-            self.pool.shutdown(wait=True)
-
     streamed, after = tmp_path / "streamed", tmp_path / "after"
-    pipeline.reconstruct(images, streamed, cheap, progress=False, frontend=Recording())
+    pipeline.reconstruct(images, streamed, cheap, progress=False, frontend=_ThreadedFrontend(gt, 2, on_submit=first_submitted.set))
     assert held == [True]
     kf_state = json.loads((streamed / "keyframes.json").read_text())
     assert len(kf_state["windows"]) >= 3, "the sequence must have at least three windows for this test"
@@ -347,7 +345,7 @@ def test_the_first_windows_start_while_keyframes_are_still_selected(sequence_fol
     first_submitted.clear()
     real_select = pipeline._select_keyframes
     monkeypatch.setattr(pipeline, "_select_keyframes", lambda *a, stream: real_select(*a, stream=False))
-    pipeline.reconstruct(images, after, cheap, progress=False, frontend=Recording())
+    pipeline.reconstruct(images, after, cheap, progress=False, frontend=_ThreadedFrontend(gt, 2, on_submit=first_submitted.set))
     assert held == [True, False]  # this run selected every keyframe first (held 10 s)
     assert json.loads((after / "keyframes.json").read_text()) == kf_state
     np.testing.assert_array_equal(_traj(streamed), _traj(after))
