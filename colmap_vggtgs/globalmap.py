@@ -10,11 +10,11 @@ adjustment of later windows still runs; the outcome is the same with or without 
 from __future__ import annotations
 
 import logging
-import time
 from typing import Any, Callable, Optional
 
 import numpy as np
 
+from .background import TimedWorker
 from .config import Settings
 from .errors import AlignmentError
 from .geometry import Sim3
@@ -35,12 +35,10 @@ class AlignmentPrefetch:
     """
 
     def __init__(self, settings: Settings) -> None:
-        from concurrent.futures import ThreadPoolExecutor
-
         from .align.retrieval import VLADDescriptor
 
         self.settings = settings
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="colmap-vggtgs-align")
+        self._worker = TimedWorker("colmap-vggtgs-align")
         self._vlad = VLADDescriptor()  # only its feature parameters are used here
         self._features: dict = {}  # frame index -> Future of [N, 128] RootSIFT
         self._links: dict = {}  # (ref submap index, src submap index) -> Future of GNAResult
@@ -48,17 +46,12 @@ class AlignmentPrefetch:
         self._window_frames: dict[int, list[int]] = {}  # window -> its prior's frames ([]: none)
         self._num_windows: Optional[int] = None
         self._vocabulary = None  # (frame indices, Future of their VLAD descriptors)
-        self.busy_seconds = 0.0  # time the background thread spent working
+        self._submit = self._worker.submit
 
-    def _submit(self, fn, *args):
-        def timed():
-            t0 = time.perf_counter()
-            try:
-                return fn(*args)
-            finally:
-                self.busy_seconds += time.perf_counter() - t0
-
-        return self._pool.submit(timed)
+    @property
+    def busy_seconds(self) -> float:
+        """Time the background thread spent working."""
+        return self._worker.busy_seconds
 
     def add_images(self, frame_indices, images) -> None:
         """Extract the retrieval features of these keyframes ([S, H, W, 3] working-size RGB)."""
@@ -135,7 +128,7 @@ class AlignmentPrefetch:
         return self._features.get(int(frame_index))
 
     def close(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        self._worker.close()
         self._features.clear()
         self._links.clear()
 

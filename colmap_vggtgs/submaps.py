@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from concurrent.futures import Future
 from typing import Callable, Iterable, Iterator, Optional, Sequence
 
+from .background import TimedWorker
 from .config import WindowSettings
 from .errors import InputError
 
@@ -103,9 +103,9 @@ class WindowFeed:
         self._error: Optional[BaseException] = None
         self._next: Future = Future()  # completes when the next window comes or the feed ends
         self._stop = False
-        self._thread: Optional[threading.Thread] = None
+        self._worker: Optional[TimedWorker] = None  # the selection's thread (start)
+        self._task: Optional[Future] = None
         self.keyframes: Optional[list[int]] = None  # every keyframe, once the feed has ended
-        self.busy_seconds = 0.0  # the selection thread's time
         if self._done:
             self._next.set_result(None)
 
@@ -116,13 +116,16 @@ class WindowFeed:
         ``on_done(keyframes, windows)`` runs on that thread once the sequence is read, before
         the windows settled only by its end are given out (an error it raises ends the feed)."""
         feed = cls()
-        feed._thread = threading.Thread(target=feed._run, args=(keyframes, settings, on_done),
-                                        name="keyframes", daemon=True)
-        feed._thread.start()
+        feed._worker = TimedWorker("colmap-vggtgs-keyframes")
+        feed._task = feed._worker.submit(feed._run, keyframes, settings, on_done)
         return feed
 
+    @property
+    def busy_seconds(self) -> float:
+        """The selection thread's time (0 for windows known in advance)."""
+        return self._worker.busy_seconds if self._worker is not None else 0.0
+
     def _run(self, keyframes, settings, on_done) -> None:
-        t0 = time.perf_counter()
         found: list[int] = []
         read_all = []  # set once the selection has read every frame
 
@@ -149,7 +152,6 @@ class WindowFeed:
         except BaseException as e:  # handed to the consumer
             self._error = e
         finally:
-            self.busy_seconds = time.perf_counter() - t0
             self._publish(None)
 
     def _publish(self, window: Optional[list[int]]) -> None:
@@ -201,13 +203,13 @@ class WindowFeed:
 
     def join(self) -> None:
         """Wait for the selection thread; raise its error, if any."""
-        if self._thread is not None:
-            self._thread.join()
+        if self._task is not None:
+            self._task.result()
         if self._error is not None:
             raise self._error
 
     def close(self) -> None:
         """Stop the selection thread (at its next keyframe) and wait for it."""
         self._stop = True
-        if self._thread is not None:
-            self._thread.join()
+        if self._worker is not None:
+            self._worker.close()

@@ -27,6 +27,7 @@ from typing import Callable, Mapping, Optional, Sequence
 import numpy as np
 import torch
 
+from .background import TimedWorker
 from .camera import Camera
 from .config import TrackingSettings
 from .geometry import Sim3
@@ -356,24 +357,19 @@ class InteriorTracker:
 
     def __init__(self, frames: Sequence[Frame], load_image: Callable[[Frame], np.ndarray],
                  settings: TrackingSettings, device: torch.device | str) -> None:
-        from concurrent.futures import ThreadPoolExecutor
-
         self._args = (list(frames), load_image)
         self.settings, self.device = settings, device
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="colmap-vggtgs-track")
+        self._worker = TimedWorker("colmap-vggtgs-track")
         self._futures: dict[int, object] = {}
-        self.busy_seconds = 0.0
+
+    @property
+    def busy_seconds(self) -> float:
+        return self._worker.busy_seconds
 
     def add(self, submap: SubmapResult) -> None:
-        def run():
-            t = time.perf_counter()
-            try:
-                return track_interior(*self._args, submap, self.settings, self.device)
-            finally:
-                self.busy_seconds += time.perf_counter() - t
-
         if int(submap.index) not in self._futures:
-            self._futures[int(submap.index)] = self._pool.submit(run)
+            self._futures[int(submap.index)] = self._worker.submit(
+                track_interior, *self._args, submap, self.settings, self.device)
 
     def results(self) -> dict[int, dict[int, tuple]]:
         out = {}
@@ -385,7 +381,7 @@ class InteriorTracker:
         return out
 
     def close(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        self._worker.close()
 
 
 def _fraction(frame: Frame, ia: int, ib: int, ts: Mapping[int, float]) -> float:
