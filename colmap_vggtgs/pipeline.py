@@ -198,7 +198,7 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         else:
             with timer.stage("keyframes"):  # streamed: until the first window is known
                 feed = _select_keyframes(frames, source, settings, out_dir, progress,
-                                         stream=source.kind != "video" and settings.frontend.overlap)
+                                         stream=source.random_access and settings.frontend.overlap)
                 feed.get(0)
         runfolder.update_state(out_dir, stage="submaps", num_frames=len(frames))
 
@@ -211,7 +211,7 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         # On a GPU this process only waits for its BA workers: each finished submap's interior
         # non-keyframes are tracked meanwhile (they depend on that submap alone). Not for a
         # video, whose decoder reads in order (the windows' frames are read meanwhile).
-        if device.type == "cuda" and settings.tracking.enabled and source.kind != "video":
+        if device.type == "cuda" and settings.tracking.enabled and source.random_access:
             from .tracking import InteriorTracker
 
             tracker = InteriorTracker(frames, source.load, settings.tracking, device)

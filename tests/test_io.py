@@ -199,6 +199,7 @@ def test_video_frames_names_timestamps_and_random_access(tmp_path):
     _write_video(path, n=12, fps=10.0)
     src = read_frames(path, InputSettings(max_size=0))
     assert src.kind == "video" and len(src) == 12 and src.size == (64, 48)
+    assert not src.random_access  # one decoder, read in order
     assert src.frames[3].name == "frame_000003.png" and src.frames[3].path is None
     np.testing.assert_allclose([f.timestamp for f in src.frames], np.arange(12) / 10.0, atol=1e-6)
     # Out-of-order access (seeks backwards) returns the right frames.
@@ -240,7 +241,7 @@ def test_tum_folder_and_rgb_subfolder(tmp_path):
     (seq / "rgb.txt").write_text("\n".join(lines) + "\n")
     (seq / "depth").mkdir()
     src = read_frames(seq)
-    assert src.kind == "tum" and len(src) == 3
+    assert src.kind == "tum" and len(src) == 3 and src.random_access
     assert src.frames[0].name == f"rgb/{stamps[0]:.6f}.png"
     np.testing.assert_allclose([f.timestamp for f in src.frames], stamps)
     sub = read_frames(seq / "rgb")

@@ -87,6 +87,12 @@ class FrameSource:
         return len(self.frames)
 
     @property
+    def random_access(self) -> bool:
+        """Whether frames can be read in any order, by several readers at once (image files);
+        a video is read in order by its one decoder."""
+        return self.kind != "video"
+
+    @property
     def scale(self) -> float:
         """working / original width."""
         return self.size[0] / self.original_size[0]
@@ -119,14 +125,14 @@ class FrameSource:
         selection): image files are decoded ``ahead`` frames in advance on threads (OpenCV
         releases the interpreter lock). Video frames, and any call out of that order, are
         read on the spot. Call ``.close()`` on the result when done."""
-        return _ReadAhead(self, frames, 0 if self.kind == "video" else ahead)
+        return _ReadAhead(self, frames, ahead if self.random_access else 0)
 
     def load_many(self, frames: Sequence[Frame | int], threads: int = 4) -> np.ndarray:
         """[S, H, W, 3] float32 stack of the given frames; image files are decoded on up to
         ``threads`` threads (OpenCV releases the interpreter lock), video frames one by one."""
         if not len(frames):
             return np.zeros((0, self.size[1], self.size[0], 3), np.float32)
-        if self.kind == "video" or threads <= 1 or len(frames) == 1:
+        if not self.random_access or threads <= 1 or len(frames) == 1:
             return np.stack([self.load(f) for f in frames])
         from concurrent.futures import ThreadPoolExecutor
 
