@@ -121,6 +121,11 @@ class BASettings:
     views_per_iter: int = 0  # frames rendered per iteration (0: all frames of the window)
     s_k: float = 2.0  # range of k1, k2, k3 (k = s_k tanh(rho))
     s_p: float = 0.05  # range of p1, p2
+    # refine the window's poses (frame 0 stays fixed): on | off | auto (off for the COLMAP
+    # frontend's priors, which SfM has already bundle-adjusted on SIFT reprojection: on fr1/rpy
+    # the photometric refinement moved them away from the ground truth, see the README; on for
+    # VGGT's feed-forward poses, as in the paper)
+    refine_poses: str = "auto"
     optimize_calibration: bool = True  # refine focal lengths and principal point
     optimize_distortion: bool = True  # refine k1, k2, k3, p1, p2
     optimize_exposure: bool = True  # per-frame affine exposure
@@ -158,6 +163,7 @@ class BASettings:
 
     def validate(self) -> None:
         _check(self.iterations >= 0, "ba.iterations must be >= 0")
+        _check(self.refine_poses in ("auto", "on", "off"), "ba.refine_poses must be auto, on or off")
         _check(self.processes >= 0, "ba.processes must be >= 0 (0: automatic, 1: in process)")
         _check(0.0 <= self.lambda_dssim <= 1.0, "ba.lambda_dssim must be in [0, 1]")
         _check(self.depth_huber >= 0, "ba.depth_huber must be >= 0 (0: plain square)")
@@ -515,6 +521,8 @@ def _coerce(v, default, key: str):
         if not isinstance(v, (list, tuple)):
             raise ConfigError(f"setting {key!r} must be a list, got {v!r}")
         return tuple(v)
+    if isinstance(default, str) and isinstance(v, bool):  # YAML 1.1 reads on / off (and yes / no) as booleans
+        return "on" if v else "off"
     if isinstance(default, str) and not isinstance(v, str):
         raise ConfigError(f"setting {key!r} must be a string, got {v!r}")
     return v

@@ -341,6 +341,44 @@ def test_colmap_frontend_on_tum_fr1_rpy(shared_data):
     assert elapsed < 300
 
 
+def _window_ate_vs_tum(shared_data: Path, names: list[str], cam_from_world: np.ndarray) -> float:
+    """Sim(3)-aligned ATE (m) of a window's camera centres against the TUM ground truth."""
+    from colmap_vggtgs.eval.trajectory import evaluate_trajectory
+    from colmap_vggtgs.geometry import se3_inverse
+    from colmap_vggtgs.io.tum import read_tum
+
+    gst, gT = read_tum(shared_data / "tum_fr1_rpy" / "groundtruth.txt")
+    stamps = np.array([float(Path(n).stem) for n in names])
+    return evaluate_trajectory(stamps, se3_inverse(np.asarray(cam_from_world, np.float64)), gst, gT).ate_rmse_m
+
+
+@pytest.mark.slow
+def test_the_ba_keeps_sfm_poses_that_the_photometric_refinement_would_worsen(shared_data):
+    """Why ba.refine_poses=auto holds the COLMAP frontend's poses: on fr1/rpy's first window at
+    the default 320 px working size, SfM's poses are closer to the ground truth than the
+    Gaussian BA's refinement of them (14.1 mm against 20.8 mm in the full run); with auto the
+    BA keeps them (tests/test_mapping.py shows it holds them exactly)."""
+    import dataclasses
+
+    import cv2
+
+    from colmap_vggtgs.config import PRESETS, Settings
+    from colmap_vggtgs.frontend.colmap import ColmapFrontend
+    from colmap_vggtgs.mapping import run_submap_ba
+    from colmap_vggtgs.mapping.ba import refines_poses
+
+    frames, imgs = _tum_window(shared_data)
+    imgs = np.stack([cv2.resize(im, (320, 240), interpolation=cv2.INTER_AREA) for im in imgs])
+    prior = ColmapFrontend(FrontendSettings()).infer(frames, imgs)
+    ba = Settings().merged(PRESETS["default"]).ba
+    assert ba.refine_poses == "auto" and prior.source == "colmap" and not refines_poses(ba, prior)
+    refined = run_submap_ba(prior, dataclasses.replace(ba, refine_poses="on"), "cpu")
+    a_sfm = _window_ate_vs_tum(shared_data, prior.names, prior.cam_from_world)
+    a_ref = _window_ate_vs_tum(shared_data, prior.names, refined.cam_from_world)
+    print(f"{len(prior.names)} frames: window ATE SfM {a_sfm * 1000:.2f} mm, refined {a_ref * 1000:.2f} mm")
+    assert a_sfm < 0.018 and a_ref > 1.2 * a_sfm
+
+
 def test_colmap_frontend_is_repeatable_on_a_weak_window(shared_data):
     """The same window twice gives the same prior. fr1/rpy frames 0-40 at 320x240 are the
     weak case: with COLMAP's threads and RANSAC seeds left free, three runs of this window

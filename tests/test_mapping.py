@@ -438,6 +438,28 @@ def test_ba_with_frozen_calibration_keeps_projection_error(synthetic_window):
     assert res.loss_history[-1] < res.loss_history[0]
 
 
+def test_ba_keeps_sfm_poses_and_refines_the_rest(synthetic_window):
+    """ba.refine_poses=auto holds the COLMAP frontend's poses exactly (SfM has bundle-adjusted
+    them) while the Gaussians and the calibration are optimised; other priors are refined."""
+    import dataclasses
+
+    from colmap_vggtgs.mapping import run_submap_ba
+    from colmap_vggtgs.mapping.ba import refines_poses
+
+    seq, prior = synthetic_window
+    sfm = dataclasses.replace(prior, source="colmap")
+    s = BASettings(**{**SYN_SETTINGS, "iterations": 5})
+    assert s.refine_poses == "auto" and not refines_poses(s, sfm) and refines_poses(s, prior)
+    assert refines_poses(dataclasses.replace(s, refine_poses="on"), sfm)
+    assert not refines_poses(dataclasses.replace(s, refine_poses="off"), prior)
+    res = run_submap_ba(sfm, s, "cpu")
+    np.testing.assert_array_equal(res.cam_from_world, sfm.cam_from_world)
+    assert res.camera != sfm.camera and res.loss_history[-1] < res.loss_history[0]
+    assert res.timings["num_gaussians"] > 0 and res.status == "ok"
+    moved = run_submap_ba(sfm, dataclasses.replace(s, refine_poses="on"), "cpu")
+    assert not np.allclose(moved.cam_from_world[1:], sfm.cam_from_world[1:], atol=1e-6)
+
+
 @pytest.mark.slow
 def test_ba_calibration_converges_from_consistent_structure():
     """With Gaussians placed through the true camera and exact poses, the calibration started at

@@ -4,7 +4,7 @@ One window prior in, one :class:`~colmap_vggtgs.types.SubmapResult` out:
 
 1. Gaussians from the prior depth (:func:`.init.init_gaussians_from_prior`);
 2. AdamW over the Gaussians (weight decay on them only), the poses (left-multiplicative
-   SE(3) increments, first pose fixed), per-frame affine exposure ``I' = exp(a) I + b`` applied
+   SE(3) increments, first pose fixed; all fixed for SfM priors, see :func:`refines_poses`), per-frame affine exposure ``I' = exp(a) I + b`` applied
    to the observed image, and the shared camera (log focal, additive principal point,
    bounded ``k_j = s_k tanh(rho)``, ``p_j = s_p tanh(rho)``), each with its own learning rate;
 3. objective ``L_rgb + lambda_depth L_depth + lambda_iso L_iso`` (:mod:`.losses`);
@@ -112,7 +112,10 @@ class SubmapBA:
                                            optimize_distortion=settings.optimize_distortion,
                                            device=dev)
         T0 = torch.as_tensor(np.asarray(prior.cam_from_world, dtype=np.float64), device=dev)
-        self.poses = PoseParameters(T0, fixed=(0,))
+        self.refine_poses = refines_poses(settings, prior)
+        self.poses = PoseParameters(T0, fixed=(0,) if self.refine_poses else range(S))
+        if not self.refine_poses:  # no pose gradients at all: the renderer skips them
+            self.poses.xi.requires_grad_(False)
         # exposure: frame 0 is fixed at (0, 0) in the stabilised variant
         n_exp = S - 1 if settings.exposure_stabilized else S
         self.exp_a = torch.nn.Parameter(torch.zeros(n_exp, device=dev), requires_grad=settings.optimize_exposure)
@@ -126,7 +129,7 @@ class SubmapBA:
         # guard keep them all the same length
         groups = [{"params": [self.params[f]], "lr": lrs[f], "weight_decay": wd, "name": "gs." + f}
                   for f in GAUSSIAN_FIELDS]
-        if S > 1:
+        if S > 1 and self.refine_poses:
             groups.append({"params": [self.poses.xi], "lr": s.lr_pose, "weight_decay": 0.0, "name": "pose"})
         for grp in self.calib.param_groups(s.lr_focal, s.lr_pp, s.lr_dist):
             groups.append({**grp, "weight_decay": 0.0, "name": "calib." + grp.get("name", "?")})
@@ -446,6 +449,26 @@ class SubmapBA:
         )
 
 
+#: Frontends whose window poses come out of a reprojection bundle adjustment already.
+SFM_PRIOR_SOURCES = ("colmap",)
+
+
+def refines_poses(settings: BASettings, prior: WindowPrior) -> bool:
+    """Whether the BA refines the window's poses: ``settings.refine_poses`` on / off, and for
+    auto, every prior except SfM's (:data:`SFM_PRIOR_SOURCES`).
+
+    The COLMAP frontend's poses minimise the SIFT reprojection error of the window's tracks. On
+    fr1/rpy's windows the photometric refinement at the default 320 px working size moved them
+    away from the ground truth (Sim(3)-aligned window ATE, mean of windows 0, 1, 3 and 4: 13.2 mm
+    as SfM left them, 19.0 mm refined; later windows within +-1 mm), while the Gaussians and the
+    calibration still gain from the joint optimisation. VGGT's feed-forward poses are what the
+    paper's BA refines.
+    """
+    if settings.refine_poses != "auto":
+        return settings.refine_poses == "on"
+    return prior.source not in SFM_PRIOR_SOURCES
+
+
 def _finite_flags(tensors: list[torch.Tensor]) -> torch.Tensor:
     """[len(tensors)] bool on the device: each tensor is all finite (no synchronisation).
 
@@ -573,10 +596,11 @@ def run_submap_ba(prior: WindowPrior, settings: BASettings, device: torch.device
                "nan_reverts": float(ba.nan_reverts)}
     res = ba.result(timings, status, message)
     res.timings["finalize"] = time.perf_counter() - t1
-    logger.info("submap %d: %d iterations in %.1f s (%.2f it/s), %d -> %d Gaussians, loss %.4f -> %.4f", index,
+    logger.info("submap %d: %d iterations in %.1f s (%.2f it/s), %d -> %d Gaussians, loss %.4f -> %.4f%s", index,
                 ba.iteration, t_opt, timings["iterations_per_s"], ba.num_init, len(ba.gaussians()),
                 ba.loss_history[0] if ba.loss_history else float("nan"),
-                ba.loss_history[-1] if ba.loss_history else float("nan"))
+                ba.loss_history[-1] if ba.loss_history else float("nan"),
+                "" if ba.refine_poses else f"; poses kept as the {prior.source} prior's (ba.refine_poses)")
     return res
 
 
