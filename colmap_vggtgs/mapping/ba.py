@@ -4,9 +4,10 @@ One window prior in, one :class:`~colmap_vggtgs.types.SubmapResult` out:
 
 1. Gaussians from the prior depth (:func:`.init.init_gaussians_from_prior`);
 2. AdamW over the Gaussians (weight decay on them only), the poses (left-multiplicative
-   SE(3) increments, first pose fixed; all fixed for SfM priors, see :func:`refines_poses`), per-frame affine exposure ``I' = exp(a) I + b`` applied
-   to the observed image, and the shared camera (log focal, additive principal point,
-   bounded ``k_j = s_k tanh(rho)``, ``p_j = s_p tanh(rho)``), each with its own learning rate;
+   SE(3) increments, first pose fixed; all fixed for SfM priors, see :func:`refines_poses`),
+   per-frame affine exposure ``I' = exp(a) I + b`` applied to the observed image, and the
+   shared camera (log focal, additive principal point, bounded ``k_j = s_k tanh(rho)``,
+   ``p_j = s_p tanh(rho)``), each with its own learning rate;
 3. objective ``L_rgb + lambda_depth L_depth + lambda_iso L_iso`` (:mod:`.losses`);
 4. periodic clone / split / prune (:mod:`.densify`);
 5. after the last iteration: the expected depth of every frame and, per Gaussian, the number
