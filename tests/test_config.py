@@ -123,3 +123,20 @@ def test_exponent_without_dot_is_a_number():
     assert s.ba.lr_pose == 1e-3 and s.ba.lr_pp == 2e-2
     with pytest.raises(ConfigError, match="must be a number"):
         Settings().merged({"ba": {"lr_pose": "fast"}})
+
+
+def test_on_and_off_are_strings_where_a_setting_is_one(tmp_path):
+    """PyYAML reads on / off as booleans; ba.refine_poses takes them as "on" / "off", from
+    --set and from config files, and rejects anything outside auto | on | off."""
+    from colmap_vggtgs.config import parse_set_items
+
+    assert Settings().ba.refine_poses == "auto"
+    for raw, want in (("off", "off"), ("on", "on"), ("false", "off"), ("auto", "auto")):
+        assert Settings().merged(parse_set_items([f"ba.refine_poses={raw}"])).ba.refine_poses == want
+    p = tmp_path / "c.yaml"
+    p.write_text("ba:\n  refine_poses: off\n")
+    assert Settings.from_yaml(p).ba.refine_poses == "off"
+    with pytest.raises(ConfigError, match="ba.refine_poses must be auto, on or off"):
+        Settings().merged(parse_set_items(["ba.refine_poses=sometimes"]))
+    with pytest.raises(ConfigError, match="must be a string"):
+        Settings().merged({"ba": {"refine_poses": 3}})
