@@ -362,7 +362,7 @@ def test_the_ba_keeps_sfm_poses_that_the_photometric_refinement_would_worsen(sha
 
     import cv2
 
-    from colmap_vggtgs.config import PRESETS, Settings
+    from colmap_vggtgs.config import Settings
     from colmap_vggtgs.frontend.colmap import ColmapFrontend
     from colmap_vggtgs.mapping import run_submap_ba
     from colmap_vggtgs.mapping.ba import refines_poses
@@ -370,7 +370,7 @@ def test_the_ba_keeps_sfm_poses_that_the_photometric_refinement_would_worsen(sha
     frames, imgs = _tum_window(shared_data)
     imgs = np.stack([cv2.resize(im, (320, 240), interpolation=cv2.INTER_AREA) for im in imgs])
     prior = ColmapFrontend(FrontendSettings()).infer(frames, imgs)
-    ba = Settings().merged(PRESETS["default"]).ba
+    ba = Settings.from_preset("default").ba
     assert ba.refine_poses == "auto" and prior.source == "colmap" and not refines_poses(ba, prior)
     refined = run_submap_ba(prior, dataclasses.replace(ba, refine_poses="on"), "cpu")
     a_sfm = _window_ate_vs_tum(shared_data, prior.names, prior.cam_from_world)
