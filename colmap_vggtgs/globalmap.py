@@ -276,8 +276,9 @@ def _loops(submaps, source, settings: Settings, chain: list[Sim3], report: dict,
     for res in submaps:
         desc.append(all_desc[start:start + len(res.frame_indices)])
         start += len(res.frame_indices)
-    # The overlap keyframe duplicates the predecessor's last frame: never a query.
-    exclude = [[0] if k > 0 else [] for k in range(len(submaps))]
+    # The overlap keyframes duplicate the predecessor's last frames: never a query.
+    exclude = [[j for j, fi in enumerate(res.frame_indices) if fi in set(submaps[k - 1].frame_indices)]
+               if k > 0 else [] for k, res in enumerate(submaps)]
     accepted = []
     from .align.pose_graph import Edge
 

@@ -8,12 +8,14 @@ depths = GT depth, each submap in its first camera's frame times its own scale.
 from __future__ import annotations
 
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
 
 from colmap_vggtgs.align.gna import align_consecutive, gna_refine
-from colmap_vggtgs.align.init import camera_tied_from_views, camera_tied_init, find_shared_frames
+from colmap_vggtgs.align.init import camera_tied_from_views, camera_tied_init, find_shared_frames, shared_frames
 from colmap_vggtgs.align.loops import colmap_bridge, verify_loop, vggt_bridge
 from colmap_vggtgs.align.retrieval import LoopCandidate, VLADDescriptor, descriptor_distances, find_loop_candidates
 from colmap_vggtgs.camera import backproject_depth
@@ -104,6 +106,43 @@ def test_camera_tied_init_matches_ground_truth(orbit):
     # the shared camera centres coincide: t0 = c_A - s0 R c_B
     c_a = -A.cam_from_world[6][:3, :3].T @ A.cam_from_world[6][:3, 3]
     assert np.allclose(init.apply(np.zeros(3)), c_a, atol=1e-9)  # c_B = 0 (B's first camera)
+
+
+def test_camera_tied_init_pools_every_shared_keyframe(orbit):
+    """Three shared keyframes (overlap O = 3): exact on clean poses; with independent pose
+    noise on each shared view of B, the pooled link is closer to the truth than the link
+    from any one shared view."""
+    from scipy.spatial.transform import Rotation
+
+    A = gt_submap(orbit, list(range(0, 8)), 1.0, index=0)
+    B = gt_submap(orbit, list(range(5, 12)), 1.1, index=1)
+    assert shared_frames(A, B) == [(5, 0), (6, 1), (7, 2)]
+    gt = gt_world_from_submap(orbit, A, 1.0).inverse() @ gt_world_from_submap(orbit, B, 1.1)
+    init, s0 = camera_tied_init(A, B)
+    _sim3_close(init, gt, rot_deg=1e-6, rel_s=1e-5, trans=1e-5)
+
+    rng = np.random.default_rng(3)
+    noisy = B.cam_from_world.copy()
+    for k in range(3):  # 1 deg and 2 cm (in B's units) of independent error per shared view
+        axis = rng.normal(size=3)
+        dR = Rotation.from_rotvec(np.radians(1.0) * axis / np.linalg.norm(axis)).as_matrix()
+        noisy[k, :3, :3] = dR @ noisy[k, :3, :3]
+        noisy[k, :3, 3] += 0.02 * 1.1 * rng.normal(size=3) / np.sqrt(3)
+    Bn = replace(B, cam_from_world=noisy)
+
+    def errors(sim):
+        return rotation_angle_deg(sim.R @ gt.R.T), np.linalg.norm(sim.t - gt.t)
+
+    pooled, _ = camera_tied_init(A, Bn)
+    single = [errors(camera_tied_init(A, Bn, a, b)[0]) for a, b in shared_frames(A, Bn)]
+    rot_p, trans_p = errors(pooled)
+    assert rot_p < min(r for r, _ in single), (rot_p, single)
+    assert trans_p < np.mean([t for _, t in single]), (trans_p, single)
+    # with one shared keyframe the pooled rule is the single-view rule
+    C = gt_submap(orbit, list(range(7, 12)), 1.1, index=2)
+    one, _ = camera_tied_init(A, C)
+    ref_one, _ = camera_tied_from_views(A.cam_from_world[7], A.depth[7], C.cam_from_world[0], C.depth[0])
+    _sim3_close(one, ref_one, rot_deg=1e-5, rel_s=1e-12, trans=1e-12)  # arccos floor
 
 
 def test_depth_ratio_is_robust_to_outliers_and_missing_pixels():

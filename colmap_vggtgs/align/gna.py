@@ -416,11 +416,11 @@ def gna_refine(ref: SubmapResult, src: SubmapResult, init: Sim3, s0: Optional[fl
 
 def align_consecutive(ref: SubmapResult, src: SubmapResult, settings: GNASettings) -> GNAResult:
     """Sequential constraint ref_from_src between consecutive submaps: camera-tied init on the
-    shared keyframe, then (when ``settings.enabled``) GNA scale refinement."""
+    shared keyframes, then (when ``settings.enabled``) GNA scale refinement."""
     from .init import camera_tied_init, find_shared_frames
 
-    a, b = find_shared_frames(ref, src)
-    init, s0 = camera_tied_init(ref, src, a, b)
+    a, b = find_shared_frames(ref, src)  # the latest shared keyframe anchors GNA's selection
+    init, s0 = camera_tied_init(ref, src)  # from every shared keyframe
     if not settings.enabled:
         return GNAResult(ref_from_src=init, s0=s0, s_star=s0, loss=float("nan"), loss_init=float("nan"),
                          success=False, improved=False, kept_scale=s0, message="GNA disabled")

@@ -9,6 +9,7 @@ and the two camera centres c_A, c_B give the translation t0 = c_A - s0 R c_B.
 from __future__ import annotations
 
 import logging
+from typing import Sequence
 
 import numpy as np
 
@@ -25,14 +26,9 @@ def camera_center(cam_from_world: np.ndarray) -> np.ndarray:
     return -T[:3, :3].T @ T[:3, 3]
 
 
-def depth_ratio_scale(depth_a: np.ndarray, depth_b: np.ndarray, min_pixels: int = 50) -> tuple[float, int]:
-    """Robust scale ``s`` with depth_a ~ s depth_b over pixels valid (> 0) in both.
-
-    ``depth_a``, ``depth_b``: [H, W] z-depth of the same image in two frames (any units).
-    Returns the median of the per-pixel ratios (taken in log space, so it is symmetric:
-    swapping a and b gives 1/s) and the number of pixels used. When the two maps have
-    different sizes, ``depth_b`` is resampled (nearest) to ``depth_a``'s grid.
-    """
+def _log_depth_ratios(depth_a: np.ndarray, depth_b: np.ndarray) -> np.ndarray:
+    """log(depth_a / depth_b) over the pixels valid (> 0, finite) in both [H, W] maps;
+    ``depth_b`` is resampled (nearest) to ``depth_a``'s grid when the sizes differ."""
     da = np.asarray(depth_a, dtype=np.float64)
     db = np.asarray(depth_b, dtype=np.float64)
     if da.ndim != 2 or db.ndim != 2:
@@ -42,12 +38,26 @@ def depth_ratio_scale(depth_a: np.ndarray, depth_b: np.ndarray, min_pixels: int 
 
         db = cv2.resize(db, (da.shape[1], da.shape[0]), interpolation=cv2.INTER_NEAREST)
     valid = np.isfinite(da) & np.isfinite(db) & (da > 0) & (db > 0)
-    n = int(valid.sum())
+    return np.log(da[valid]) - np.log(db[valid])
+
+
+def depth_ratio_scale(depth_a: np.ndarray, depth_b: np.ndarray, min_pixels: int = 50) -> tuple[float, int]:
+    """Robust scale ``s`` with depth_a ~ s depth_b over pixels valid (> 0) in both.
+
+    ``depth_a``, ``depth_b``: [H, W] z-depth of the same image in two frames (any units), or
+    lists of such maps of several shared images (their pixels are pooled).
+    Returns the median of the per-pixel ratios (taken in log space, so it is symmetric:
+    swapping a and b gives 1/s) and the number of pixels used. When the two maps have
+    different sizes, ``depth_b`` is resampled (nearest) to ``depth_a``'s grid.
+    """
+    pairs = (list(zip(depth_a, depth_b)) if isinstance(depth_a, (list, tuple))
+             else [(depth_a, depth_b)])
+    lr = np.concatenate([_log_depth_ratios(a, b) for a, b in pairs])
+    n = int(lr.size)
     if n < min_pixels:
         raise AlignmentError(
             f"only {n} pixels have depth in both views (need {min_pixels}); "
             "the shared image is not covered by both submaps' Gaussians")
-    lr = np.log(da[valid]) - np.log(db[valid])
     return float(np.exp(np.median(lr))), n
 
 
@@ -68,6 +78,40 @@ def camera_tied_from_views(cam_from_a: np.ndarray, depth_a: np.ndarray,
     return Sim3(s0, R, t0), s0
 
 
+def camera_tied_from_shared_views(cams_a: Sequence[np.ndarray], depths_a: Sequence[np.ndarray],
+                                  cams_b: Sequence[np.ndarray], depths_b: Sequence[np.ndarray]
+                                  ) -> tuple[Sim3, float]:
+    """``a_from_b`` Sim(3) from several images each seen in both frames a and b.
+
+    The camera-tied rule of :func:`camera_tied_from_views` pooled over the shared images:
+    R is the chordal mean of the per-image rotations R_a,i^T R_b,i, s0 the median depth
+    ratio over all their pixels, and t0 the mean of c_a,i - s0 R c_b,i, so the shared
+    camera centres coincide in the least-squares sense. With one image it is exactly
+    :func:`camera_tied_from_views`. Returns (a_from_b, s0).
+    """
+    if not cams_a or len(cams_a) != len(cams_b):
+        raise AlignmentError(f"need the same number (>= 1) of shared images in both frames, "
+                             f"got {len(cams_a)} and {len(cams_b)}")
+    Ta = [np.asarray(T, dtype=np.float64) for T in cams_a]
+    Tb = [np.asarray(T, dtype=np.float64) for T in cams_b]
+    rots = [a[:3, :3].T @ b[:3, :3] for a, b in zip(Ta, Tb)]
+    if len(rots) == 1:
+        R = rots[0]
+    else:  # the rotation nearest (Frobenius) to the mean of the per-image rotations
+        U, _, Vt = np.linalg.svd(np.mean(rots, axis=0))
+        R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    s0, _ = depth_ratio_scale(list(depths_a), list(depths_b))
+    t0 = np.mean([camera_center(a) - s0 * R @ camera_center(b) for a, b in zip(Ta, Tb)], axis=0)
+    return Sim3(s0, R, t0), s0
+
+
+def shared_frames(ref: SubmapResult, src: SubmapResult) -> list[tuple[int, int]]:
+    """(local index in ref, local index in src) of every keyframe both submaps contain,
+    in ref's order (with overlap O = 1: ref's last and src's first keyframe)."""
+    pos_src = {fi: k for k, fi in enumerate(src.frame_indices)}
+    return [(k, pos_src[fi]) for k, fi in enumerate(ref.frame_indices) if fi in pos_src]
+
+
 def find_shared_frames(ref: SubmapResult, src: SubmapResult) -> tuple[int, int]:
     """Local indices (in ref, in src) of the keyframe both submaps contain.
 
@@ -85,19 +129,27 @@ def find_shared_frames(ref: SubmapResult, src: SubmapResult) -> tuple[int, int]:
 
 def camera_tied_init(ref: SubmapResult, src: SubmapResult, shared_ref: int | None = None,
                      shared_src: int | None = None) -> tuple[Sim3, float]:
-    """Camera-tied ``ref_from_src`` Sim(3) of two submaps sharing a keyframe.
+    """Camera-tied ``ref_from_src`` Sim(3) of two submaps sharing keyframes.
 
-    ``shared_ref`` / ``shared_src``: the shared keyframe's local index in ``ref`` / ``src``
-    (found from the frame indices when None). Uses the BA poses ``cam_from_world``
-    (submap frames) and rendered depths ``SubmapResult.depth`` [S, H, W] of that image.
+    ``shared_ref`` / ``shared_src``: one shared keyframe's local index in ``ref`` / ``src``.
+    When both are None, every keyframe the two submaps share is used
+    (:func:`camera_tied_from_shared_views`; with overlap O = 1 that is the one overlap
+    keyframe). Uses the BA poses ``cam_from_world`` (submap frames) and rendered depths
+    ``SubmapResult.depth`` [S, H, W] of those images.
     Returns (ref_from_src, s0): x_ref = s0 R x_src + t0 with t0 = c_ref - s0 R c_src,
     so the shared camera centres coincide.
     """
-    if shared_ref is None or shared_src is None:
+    if shared_ref is None and shared_src is None:
+        pairs = shared_frames(ref, src)
+        if not pairs:
+            find_shared_frames(ref, src)  # raises the error that names both submaps
+    else:
         a, b = find_shared_frames(ref, src)
-        shared_ref = a if shared_ref is None else shared_ref
-        shared_src = b if shared_src is None else shared_src
-    sim, s0 = camera_tied_from_views(ref.cam_from_world[shared_ref], ref.depth[shared_ref],
-                                     src.cam_from_world[shared_src], src.depth[shared_src])
-    log.debug("camera-tied init submap %d <- %d: s0 = %.4f", ref.index, src.index, s0)
+        pairs = [(a if shared_ref is None else shared_ref, b if shared_src is None else shared_src)]
+    sim, s0 = camera_tied_from_shared_views([ref.cam_from_world[a] for a, _ in pairs],
+                                            [ref.depth[a] for a, _ in pairs],
+                                            [src.cam_from_world[b] for _, b in pairs],
+                                            [src.depth[b] for _, b in pairs])
+    log.debug("camera-tied init submap %d <- %d from %d shared keyframe(s): s0 = %.4f",
+              ref.index, src.index, len(pairs), s0)
     return sim, s0
