@@ -56,13 +56,14 @@ class KeyframeSettings:
 @dataclass
 class WindowSettings:
     size: int = 24  # S: new keyframes per submap window
-    overlap: int = 1  # O: keyframes shared with the previous window
+    overlap: int = 1  # O: keyframes shared with the previous window (paper: 1; 3 was worse on fr1/rpy)
     min_tail: int = 3  # a last window with fewer new keyframes is merged into the previous one
 
     def validate(self) -> None:
         _check(self.min_tail >= 1, "windows.min_tail must be >= 1")
         _check(self.size >= 2, "windows.size must be >= 2")
-        _check(self.overlap == 1, "windows.overlap must be 1 (the alignment uses one shared keyframe)")
+        _check(1 <= self.overlap < self.size,
+               f"windows.overlap must be >= 1 and below windows.size ({self.size}), got {self.overlap}")
 
 
 @dataclass

@@ -1,16 +1,18 @@
-"""Submap windows of S new keyframes + O = 1 overlap (paper, "Submaps and Initialization").
+"""Submap windows of S new keyframes + O overlap (paper, "Submaps and Initialization": O = 1).
 
-Rule (S = ``settings.size``, O = ``settings.overlap`` = 1, T = ``settings.min_tail``):
+Rule (S = ``settings.size``, O = ``settings.overlap``, default 1, T = ``settings.min_tail``):
 
 * every window has S + O keyframes; window 0 takes keyframes ``[0, S + O)``; window
-  k > 0 starts with the last keyframe of window k - 1 (the overlap) followed by S new
-  keyframes, so consecutive windows share exactly one keyframe;
-* the last window holds whatever new keyframes remain (1 overlap + r new, r < S);
+  k > 0 starts with the last O keyframes of window k - 1 (the overlap) followed by S new
+  keyframes, so consecutive windows share exactly O keyframes;
+* the last window holds whatever new keyframes remain (O overlap + r new, r < S);
   when r < T (a tail too short to form a useful submap) those r keyframes are appended
   to the previous window instead, which then has up to S + O + T - 1 keyframes;
 * inputs of at most S + O + T - 1 keyframes form one window (a single keyframe gives a
   one-frame window: the caller decides whether that can be mapped).
-"""
+
+The alignment ties consecutive submaps through all their shared keyframes
+(:func:`align.init.camera_tied_init`)."""
 
 from __future__ import annotations
 
@@ -31,10 +33,10 @@ def make_windows(keyframes: Sequence[int], settings: WindowSettings) -> list[lis
 
     Args:
         keyframes: keyframe indices in sequence order (strictly increasing).
-        settings: window size S, overlap O (= 1) and the tail-merging limit.
+        settings: window size S, overlap O and the tail-merging limit.
 
     Returns:
-        One list of keyframe indices per window; ``windows[k][0] == windows[k-1][-1]``.
+        One list of keyframe indices per window; ``windows[k][:O] == windows[k-1][-O:]``.
     """
     kf = [int(k) for k in keyframes]
     if not kf:

@@ -38,6 +38,8 @@ def test_presets_and_yaml_round_trip(tmp_path):
     ({"export": {"camera_model": "PINHOLE"}}, "camera_model"),
     ({"ba": 3}, "section"),
     ({"ba": {"depth_huber": -1.0}}, "ba.depth_huber"),
+    ({"windows": {"overlap": 0}}, "windows.overlap must be >= 1"),
+    ({"windows": {"size": 4, "overlap": 4}}, r"below windows.size \(4\)"),
 ])
 def test_invalid_settings_are_rejected_with_the_key(override, match):
     with pytest.raises(ConfigError, match=match):

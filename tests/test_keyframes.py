@@ -146,6 +146,18 @@ def test_windows_exact_multiple_and_short_inputs():
     assert [len(x) for x in make_windows(list(range(28)), WindowSettings())] == [25, 4]
 
 
+def test_windows_with_several_overlap_keyframes():
+    kf = list(range(60))
+    w = make_windows(kf, WindowSettings(size=20, overlap=3))
+    assert [len(x) for x in w] == [23, 23, 20]  # 23 + 20 + 17 new keyframes
+    assert w[-1][-3:] == [57, 58, 59]
+    for a, b in zip(w, w[1:]):
+        assert b[:3] == a[-3:]  # each window starts with the previous one's last 3
+        assert not set(a[:-3]) & set(b)
+    assert sorted(set(k for x in w for k in x)) == kf
+    assert list(stream_windows(iter(kf), WindowSettings(size=20, overlap=3))) == w
+
+
 def test_windows_other_size_and_errors():
     w = make_windows(list(range(10)), WindowSettings(size=4, min_tail=2))
     assert w == [[0, 1, 2, 3, 4], [4, 5, 6, 7, 8, 9]]
