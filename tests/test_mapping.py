@@ -63,10 +63,10 @@ def test_depth_loss_huber_bounds_outlier_pixels():
     Dp = torch.ones(1, 1, 2)
     Dh = torch.tensor([[[1.53, 50.03]]], requires_grad=True)  # r = 0.5 and 49
     C, A = torch.ones_like(Dp), torch.ones_like(Dp)
-    plain = float(depth_loss(Dh, A, Dp, C, 0.03, 1e-6).loss)
+    plain = depth_loss(Dh, A, Dp, C, 0.03, 1e-6).loss.detach().item()
     assert plain == pytest.approx((0.5 ** 2 + 49 ** 2) / 2, rel=1e-4)
     loss = depth_loss(Dh, A, Dp, C, 0.03, 1e-6, huber=1.0).loss
-    assert float(loss) == pytest.approx((0.5 ** 2 + (2 * 49 - 1)) / 2, rel=1e-4)
+    assert loss.detach().item() == pytest.approx((0.5 ** 2 + (2 * 49 - 1)) / 2, rel=1e-4)
     loss.backward()
     torch.testing.assert_close(Dh.grad, torch.tensor([[[0.5, 1.0]]]), rtol=1e-4, atol=1e-6)  # 2 r / 2, 2 / 2
 
