@@ -255,6 +255,7 @@ def _loops(submaps, source, settings: Settings, chain: list[Sim3], report: dict,
     """Retrieval, bridge and GNA verification for every submap; accepted edges."""
     if not settings.loops.enabled or len(submaps) < settings.loops.min_submap_gap + 1:
         return []
+    from .align.init import shared_frames
     from .align.loops import colmap_bridge, verify_loop, vggt_bridge
     from .align.retrieval import find_loop_candidates
 
@@ -277,8 +278,8 @@ def _loops(submaps, source, settings: Settings, chain: list[Sim3], report: dict,
         desc.append(all_desc[start:start + len(res.frame_indices)])
         start += len(res.frame_indices)
     # The overlap keyframes duplicate the predecessor's last frames: never a query.
-    exclude = [[j for j, fi in enumerate(res.frame_indices) if fi in set(submaps[k - 1].frame_indices)]
-               if k > 0 else [] for k, res in enumerate(submaps)]
+    exclude = [[b for _, b in shared_frames(submaps[k - 1], res)] if k > 0 else []
+               for k, res in enumerate(submaps)]
     accepted = []
     from .align.pose_graph import Edge
 

@@ -19,6 +19,8 @@ from ..types import SubmapResult
 
 log = logging.getLogger(__name__)
 
+MIN_SHARED_PIXELS = 50  # pixels with depth in both views that a depth-ratio scale needs
+
 
 def camera_center(cam_from_world: np.ndarray) -> np.ndarray:
     """[3] centre (in the pose's world frame) of a [4, 4] cam_from_world."""
@@ -41,24 +43,26 @@ def _log_depth_ratios(depth_a: np.ndarray, depth_b: np.ndarray) -> np.ndarray:
     return np.log(da[valid]) - np.log(db[valid])
 
 
-def depth_ratio_scale(depth_a: np.ndarray, depth_b: np.ndarray, min_pixels: int = 50) -> tuple[float, int]:
-    """Robust scale ``s`` with depth_a ~ s depth_b over pixels valid (> 0) in both.
-
-    ``depth_a``, ``depth_b``: [H, W] z-depth of the same image in two frames (any units), or
-    lists of such maps of several shared images (their pixels are pooled).
-    Returns the median of the per-pixel ratios (taken in log space, so it is symmetric:
-    swapping a and b gives 1/s) and the number of pixels used. When the two maps have
-    different sizes, ``depth_b`` is resampled (nearest) to ``depth_a``'s grid.
-    """
-    pairs = (list(zip(depth_a, depth_b)) if isinstance(depth_a, (list, tuple))
-             else [(depth_a, depth_b)])
-    lr = np.concatenate([_log_depth_ratios(a, b) for a, b in pairs])
-    n = int(lr.size)
+def _median_scale(log_ratios: np.ndarray, min_pixels: int) -> tuple[float, int]:
+    """exp(median) of per-pixel log depth ratios, and their number (>= ``min_pixels``)."""
+    n = int(log_ratios.size)
     if n < min_pixels:
         raise AlignmentError(
             f"only {n} pixels have depth in both views (need {min_pixels}); "
             "the shared image is not covered by both submaps' Gaussians")
-    return float(np.exp(np.median(lr))), n
+    return float(np.exp(np.median(log_ratios))), n
+
+
+def depth_ratio_scale(depth_a: np.ndarray, depth_b: np.ndarray,
+                      min_pixels: int = MIN_SHARED_PIXELS) -> tuple[float, int]:
+    """Robust scale ``s`` with depth_a ~ s depth_b over pixels valid (> 0) in both.
+
+    ``depth_a``, ``depth_b``: [H, W] z-depth of the same image in two frames (any units).
+    Returns the median of the per-pixel ratios (taken in log space, so it is symmetric:
+    swapping a and b gives 1/s) and the number of pixels used. When the two maps have
+    different sizes, ``depth_b`` is resampled (nearest) to ``depth_a``'s grid.
+    """
+    return _median_scale(_log_depth_ratios(depth_a, depth_b), min_pixels)
 
 
 def camera_tied_from_views(cam_from_a: np.ndarray, depth_a: np.ndarray,
@@ -70,12 +74,7 @@ def camera_tied_from_views(cam_from_a: np.ndarray, depth_a: np.ndarray,
     Rotation R = R_a^T R_b, s0 = median depth ratio, t0 = c_a - s0 R c_b.
     Returns (a_from_b, s0).
     """
-    Ta = np.asarray(cam_from_a, dtype=np.float64)
-    Tb = np.asarray(cam_from_b, dtype=np.float64)
-    R = Ta[:3, :3].T @ Tb[:3, :3]
-    s0, _ = depth_ratio_scale(depth_a, depth_b)
-    t0 = camera_center(Ta) - s0 * R @ camera_center(Tb)
-    return Sim3(s0, R, t0), s0
+    return camera_tied_from_shared_views([cam_from_a], [depth_a], [cam_from_b], [depth_b])
 
 
 def camera_tied_from_shared_views(cams_a: Sequence[np.ndarray], depths_a: Sequence[np.ndarray],
@@ -83,11 +82,11 @@ def camera_tied_from_shared_views(cams_a: Sequence[np.ndarray], depths_a: Sequen
                                   ) -> tuple[Sim3, float]:
     """``a_from_b`` Sim(3) from several images each seen in both frames a and b.
 
-    The camera-tied rule of :func:`camera_tied_from_views` pooled over the shared images:
-    R is the chordal mean of the per-image rotations R_a,i^T R_b,i, s0 the median depth
-    ratio over all their pixels, and t0 the mean of c_a,i - s0 R c_b,i, so the shared
-    camera centres coincide in the least-squares sense. With one image it is exactly
-    :func:`camera_tied_from_views`. Returns (a_from_b, s0).
+    The camera-tied rule pooled over the shared images: R is the chordal mean of the
+    per-image rotations R_a,i^T R_b,i (with one image, R_a^T R_b itself), s0 the median depth
+    ratio over all their pixels (:func:`depth_ratio_scale`), and t0 the mean of
+    c_a,i - s0 R c_b,i, so the shared camera centres coincide in the least-squares sense.
+    Returns (a_from_b, s0).
     """
     if not cams_a or len(cams_a) != len(cams_b):
         raise AlignmentError(f"need the same number (>= 1) of shared images in both frames, "
@@ -100,7 +99,8 @@ def camera_tied_from_shared_views(cams_a: Sequence[np.ndarray], depths_a: Sequen
     else:  # the rotation nearest (Frobenius) to the mean of the per-image rotations
         U, _, Vt = np.linalg.svd(np.mean(rots, axis=0))
         R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
-    s0, _ = depth_ratio_scale(list(depths_a), list(depths_b))
+    s0, _ = _median_scale(np.concatenate([_log_depth_ratios(a, b) for a, b in zip(depths_a, depths_b)]),
+                          MIN_SHARED_PIXELS)
     t0 = np.mean([camera_center(a) - s0 * R @ camera_center(b) for a, b in zip(Ta, Tb)], axis=0)
     return Sim3(s0, R, t0), s0
 
@@ -118,13 +118,11 @@ def find_shared_frames(ref: SubmapResult, src: SubmapResult) -> tuple[int, int]:
     With overlap O = 1 this is ref's last and src's first keyframe; when several are
     shared the latest in ref is taken.
     """
-    pos_src = {fi: k for k, fi in enumerate(src.frame_indices)}
-    for k in range(len(ref.frame_indices) - 1, -1, -1):
-        fi = ref.frame_indices[k]
-        if fi in pos_src:
-            return k, pos_src[fi]
-    raise AlignmentError(f"submaps {ref.index} and {src.index} share no keyframe "
-                         f"(ref frames {ref.frame_indices[:3]}..., src frames {src.frame_indices[:3]}...)")
+    pairs = shared_frames(ref, src)
+    if not pairs:
+        raise AlignmentError(f"submaps {ref.index} and {src.index} share no keyframe "
+                             f"(ref frames {ref.frame_indices[:3]}..., src frames {src.frame_indices[:3]}...)")
+    return pairs[-1]
 
 
 def camera_tied_init(ref: SubmapResult, src: SubmapResult, shared_ref: int | None = None,
@@ -140,12 +138,12 @@ def camera_tied_init(ref: SubmapResult, src: SubmapResult, shared_ref: int | Non
     so the shared camera centres coincide.
     """
     if shared_ref is None and shared_src is None:
-        pairs = shared_frames(ref, src)
-        if not pairs:
-            find_shared_frames(ref, src)  # raises the error that names both submaps
-    else:
+        pairs = shared_frames(ref, src) or [find_shared_frames(ref, src)]  # the latter raises
+    elif shared_ref is None or shared_src is None:
         a, b = find_shared_frames(ref, src)
         pairs = [(a if shared_ref is None else shared_ref, b if shared_src is None else shared_src)]
+    else:
+        pairs = [(shared_ref, shared_src)]
     sim, s0 = camera_tied_from_shared_views([ref.cam_from_world[a] for a, _ in pairs],
                                             [ref.depth[a] for a, _ in pairs],
                                             [src.cam_from_world[b] for _, b in pairs],
