@@ -256,15 +256,18 @@ class PoseGraphSettings:
 @dataclass
 class GlobalBASettings:
     """Global keyframe bundle adjustment after the pose graph (not in the paper): SIFT tracks
-    across all keyframes re-anchor the rigid submaps. Opt-in: on fr1/rpy its effect on the ATE
-    ranged from -13 % to +18 % with the order of the same work (README, known limits)."""
+    across all keyframes, with the shared focal length and distortion, re-anchor the rigid
+    submaps. Opt-in for its time: on fr1/rpy (H100) it cut the ATE from 0.034 to 0.027 m and took
+    the run from 68 to 295 s (README, known limits)."""
 
     enabled: bool = False  # opt-in (--set global_ba.enabled=true)
     neighbours: int = 10  # match each keyframe with this many following keyframes
     max_features: int = 4096  # SIFT features per keyframe (at the input resolution)
     rounds: int = 3  # bundle adjustment rounds (each: adjust, filter, re-triangulate, adjust, filter)
     loss_scale: float = 1.0  # soft-L1 loss scale (px)
-    max_iterations: int = 100  # Ceres iterations per adjustment
+    # Ceres iterations per adjustment (fr1/rpy: 2 rounds of 40 gave keyframe ATE 2.53 cm in 82 s of
+    # adjustment against 2.50 cm in 193 s, but failed the test on the synthetic orbit's drift)
+    max_iterations: int = 100
     function_tolerance: float = 0.0  # ... stop earlier at this relative cost change (0: COLMAP's default, never)
     filter_max_reprojection_error: float = 4.0  # drop observations beyond this after each adjustment (px)
     filter_min_tri_angle: float = 1.5  # ... and points seen under a smaller triangulation angle (deg)
@@ -273,6 +276,11 @@ class GlobalBASettings:
     min_keyframes: int = 8  # run only with at least this many keyframes
     min_registered: float = 0.5  # keep the result only if this share of keyframes was adjusted
     max_reprojection_error: float = 2.0  # ... and the final mean reprojection error is at most this (px)
+    # refine the shared camera's focal length and distortion with the keyframe poses (the principal
+    # point stays): on full fr1/rpy's submaps keyframe ATE 3.16 -> 2.50 cm with it, 3.07 cm without,
+    # and it no longer moved with the order of COLMAP's work; on its first 300 frames 3.60 -> 3.52 cm
+    # with it, 3.30 cm without (README)
+    refine_calibration: bool = True
 
     def validate(self) -> None:
         _check(self.neighbours >= 1 and self.max_features >= 100 and self.rounds >= 1,

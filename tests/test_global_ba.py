@@ -117,3 +117,25 @@ def test_global_ba_off_or_failing_keeps_the_pose_graph(chain):
     world, report = refine_submap_transforms(submaps, drifted, Broken(seq.images), seq.camera,
                                              GlobalBASettings(enabled=True), threads=1)
     assert world == drifted and not report["ran"] and "unreadable frame" in report["message"]
+
+
+@pytest.mark.slow
+def test_global_ba_refines_a_wrong_focal_length(chain):
+    """Given a camera 6 % too long in focal length, the adjustment recovers the focal (the
+    principal point is held) and undoes the drift; holding the wrong focal fixed does worse."""
+    seq, submaps, truth, drifted = chain
+    wrong = seq.camera.replace(fx=seq.camera.fx * 1.06, fy=seq.camera.fy * 1.06)
+    extent = np.ptp(se3_inverse(seq.cam_from_world)[:, :3, 3], axis=0).max()
+    ate = {}
+    for refine in (True, False):
+        settings = Settings().merged({"global_ba": {"enabled": True, "refine_calibration": refine}}).global_ba
+        world, report = refine_submap_transforms(submaps, drifted, _Source(seq.images), wrong, settings, threads=2)
+        assert report["ran"], report
+        model, params = report["camera"]["model"], report["camera"]["params"]
+        assert model == "FULL_OPENCV" and report["camera"]["width"] == seq.camera.width
+        f_want = seq.camera.fx if refine else wrong.fx
+        assert abs(params[0] / f_want - 1) < 0.01 and abs(params[1] / seq.camera.fy - (1 if refine else 1.06)) < 0.01
+        assert params[2] == pytest.approx(wrong.cx + 0.5) and params[3] == pytest.approx(wrong.cy + 0.5)
+        ate[refine] = _keyframe_ate(seq, submaps, world)
+    assert ate[True] < 0.003 * extent, (ate, extent)
+    assert ate[True] < ate[False], ate

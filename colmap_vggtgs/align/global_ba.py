@@ -7,8 +7,11 @@ walk. Feature tracks see every keyframe that observes a scene point, across subm
 stage extracts SIFT features on the keyframes (pycolmap, at the input resolution), matches
 each keyframe with its next ``neighbours`` keyframes, triangulates the matches with the
 pose-graph poses and the run's calibration, and bundle-adjusts the keyframe poses and points
-(calibration fixed: the Gaussian BA estimated it; a robust loss; COLMAP's filtering and
-re-triangulation between rounds).
+(with ``refine_calibration`` the shared focal length and distortion too, the principal point
+held; a robust loss; COLMAP's filtering and re-triangulation between rounds). The Gaussian BA's
+calibration is a consensus of per-submap estimates; refined over every keyframe at once it lets
+the tracks bend the chain less (fr1/rpy: keyframe ATE 3.16 -> 2.50 cm, against 3.07 cm with the
+calibration held). The refined camera is reported, not exported: the submaps keep their own.
 
 As in the pose graph, only the G_i change: each submap stays rigid (its Gaussians, local poses
 and calibration are unchanged) and its new G_i is the similarity that best maps its local
@@ -222,7 +225,10 @@ def _adjust(kf: dict[int, np.ndarray], source, camera: Camera, settings: GlobalB
         stats["initial_points"] = int(rec.num_points3D())
         stats["initial_reprojection_error"] = float(rec.compute_mean_reprojection_error())
         ba = pycolmap.BundleAdjustmentOptions()
-        ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
+        # The Gaussian BA's calibration is a consensus of per-submap estimates (fr1/rpy: 15 px from
+        # the factory camera); held fixed, its error bends the adjusted chain
+        ba.refine_focal_length = ba.refine_extra_params = bool(settings.refine_calibration)
+        ba.refine_principal_point = False
         ba.print_summary = False
         ba.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
         ba.ceres.loss_function_scale = float(settings.loss_scale)
@@ -257,6 +263,9 @@ def _adjust(kf: dict[int, np.ndarray], source, camera: Camera, settings: GlobalB
     stats["mean_track_length"] = float(rec.compute_mean_track_length()) if rec.num_points3D() else 0.0
     stats["reprojection_error"] = float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else float("inf")
     stats["keyframes_adjusted"] = len(out)
+    cam = next(iter(rec.cameras.values()))
+    stats["camera"] = {"model": cam.model.name, "width": int(cam.width), "height": int(cam.height),
+                       "params": [float(v) for v in cam.params]}
     return out, stats
 
 
