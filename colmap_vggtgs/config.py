@@ -257,8 +257,8 @@ class PoseGraphSettings:
 class GlobalBASettings:
     """Global keyframe bundle adjustment after the pose graph (not in the paper): SIFT tracks
     across all keyframes, with the shared focal length and distortion, re-anchor the rigid
-    submaps. Opt-in for its time: on fr1/rpy (H100) it cut the ATE from 0.034 to 0.027 m and took
-    the run from 68 to 295 s (README, known limits)."""
+    submaps. Opt-in for its time: on fr1/rpy (one H200) it cut the ATE from 0.035 to 0.027 m and
+    took the run from 74 to 225 s (README, known limits)."""
 
     enabled: bool = False  # opt-in (--set global_ba.enabled=true)
     neighbours: int = 10  # match each keyframe with this many following keyframes
@@ -276,9 +276,9 @@ class GlobalBASettings:
     min_keyframes: int = 8  # run only with at least this many keyframes
     min_registered: float = 0.5  # keep the result only if this share of keyframes was adjusted
     max_reprojection_error: float = 2.0  # ... and the final mean reprojection error is at most this (px)
-    # refine the shared camera's focal length and distortion with the keyframe poses (the principal
-    # point stays): on full fr1/rpy's submaps keyframe ATE 3.16 -> 2.50 cm with it, 3.07 cm without,
-    # and it no longer moved with the order of COLMAP's work; on its first 300 frames 3.60 -> 3.52 cm
+    # refine the shared focal length and distortion (COLMAP OPENCV: k1, k2, p1, p2; the run's k3 is
+    # refit away, the principal point stays) with the keyframe poses: on full fr1/rpy's submaps
+    # keyframe ATE 3.16 -> 2.53 cm with it, 3.07 cm without; on its first 300 frames 3.60 -> 3.45 cm
     # with it, 3.30 cm without (README)
     refine_calibration: bool = True
 

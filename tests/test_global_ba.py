@@ -132,7 +132,7 @@ def test_global_ba_refines_a_wrong_focal_length(chain):
         world, report = refine_submap_transforms(submaps, drifted, _Source(seq.images), wrong, settings, threads=2)
         assert report["ran"], report
         model, params = report["camera"]["model"], report["camera"]["params"]
-        assert model == "FULL_OPENCV" and report["camera"]["width"] == seq.camera.width
+        assert model == ("OPENCV" if refine else "FULL_OPENCV") and report["camera"]["width"] == seq.camera.width
         f_want = seq.camera.fx if refine else wrong.fx
         assert abs(params[0] / f_want - 1) < 0.01 and abs(params[1] / seq.camera.fy - (1 if refine else 1.06)) < 0.01
         assert params[2] == pytest.approx(wrong.cx + 0.5) and params[3] == pytest.approx(wrong.cy + 0.5)

@@ -7,11 +7,13 @@ walk. Feature tracks see every keyframe that observes a scene point, across subm
 stage extracts SIFT features on the keyframes (pycolmap, at the input resolution), matches
 each keyframe with its next ``neighbours`` keyframes, triangulates the matches with the
 pose-graph poses and the run's calibration, and bundle-adjusts the keyframe poses and points
-(with ``refine_calibration`` the shared focal length and distortion too, the principal point
-held; a robust loss; COLMAP's filtering and re-triangulation between rounds). The Gaussian BA's
-calibration is a consensus of per-submap estimates; refined over every keyframe at once it lets
-the tracks bend the chain less (fr1/rpy: keyframe ATE 3.16 -> 2.50 cm, against 3.07 cm with the
-calibration held). The refined camera is reported, not exported: the submaps keep their own.
+(with ``refine_calibration`` the shared focal length and OPENCV distortion k1, k2, p1, p2 too,
+the principal point held; a robust loss; COLMAP's filtering and re-triangulation between
+rounds). The Gaussian BA's calibration is a consensus of per-submap estimates; refined over
+every keyframe at once it lets the tracks bend the chain less (full fr1/rpy: keyframe ATE
+3.16 -> 2.53 cm, against 3.07 cm with the calibration held). The refined camera is reported,
+not exported (the submaps keep their own): on fr1/rpy it lies further from the factory camera
+than the run's (focal 538/544 px against 528/520 px; factory 517/517 px).
 
 As in the pose graph, only the G_i change: each submap stays rigid (its Gaussians, local poses
 and calibration are unchanged) and its new G_i is the similarity that best maps its local
@@ -176,7 +178,14 @@ def _adjust(kf: dict[int, np.ndarray], source, camera: Camera, settings: GlobalB
         list(pool.map(write, order))
     seconds = {"images": time.perf_counter() - tic}
     W, H = (int(v) for v in source.original_size)
-    model, params = camera.scaled(W, H).to_colmap("FULL_OPENCV")
+    if settings.refine_calibration:
+        # refined in COLMAP's OPENCV model (k1, k2, p1, p2): FULL_OPENCV's rational terms k4-k6
+        # take any value when free (fr1/rpy: k3 75, k6 72); the run's k3 is refit away first
+        from ..camera_fit import refit_camera
+
+        model, params = refit_camera(camera.scaled(W, H))[0].to_colmap("OPENCV")
+    else:
+        model, params = camera.scaled(W, H).to_colmap("FULL_OPENCV")
     db_path = work / "database.db"
     stats: dict[str, Any] = {}
     with _colmap_output_to(work / "colmap.log"):
@@ -228,7 +237,7 @@ def _adjust(kf: dict[int, np.ndarray], source, camera: Camera, settings: GlobalB
         # The Gaussian BA's calibration is a consensus of per-submap estimates (fr1/rpy: 15 px from
         # the factory camera); held fixed, its error bends the adjusted chain
         ba.refine_focal_length = ba.refine_extra_params = bool(settings.refine_calibration)
-        ba.refine_principal_point = False
+        ba.refine_principal_point = False  # fr1/rpy: 2.82 cm with it free, 2.53 cm held
         ba.print_summary = False
         ba.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
         ba.ceres.loss_function_scale = float(settings.loss_scale)
