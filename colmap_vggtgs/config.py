@@ -265,8 +265,9 @@ class GlobalBASettings:
     max_features: int = 4096  # SIFT features per keyframe (at the input resolution)
     rounds: int = 3  # bundle adjustment rounds (each: adjust, filter, re-triangulate, adjust, filter)
     loss_scale: float = 1.0  # soft-L1 loss scale (px)
-    # Ceres iterations per adjustment (fr1/rpy: 2 rounds of 40 gave keyframe ATE 2.53 cm in 82 s of
-    # adjustment against 2.50 cm in 193 s, but failed the test on the synthetic orbit's drift)
+    # Ceres iterations per adjustment (fr1/rpy, calibration refined in FULL_OPENCV: 2 rounds of 40
+    # gave keyframe ATE 2.53 cm in 82 s of adjustment against 2.50 cm in 193 s, but failed the test
+    # on the synthetic orbit's drift)
     max_iterations: int = 100
     function_tolerance: float = 0.0  # ... stop earlier at this relative cost change (0: COLMAP's default, never)
     filter_max_reprojection_error: float = 4.0  # drop observations beyond this after each adjustment (px)

@@ -133,8 +133,8 @@ def test_global_ba_refines_a_wrong_focal_length(chain):
         assert report["ran"], report
         model, params = report["camera"]["model"], report["camera"]["params"]
         assert model == ("OPENCV" if refine else "FULL_OPENCV") and report["camera"]["width"] == seq.camera.width
-        f_want = seq.camera.fx if refine else wrong.fx
-        assert abs(params[0] / f_want - 1) < 0.01 and abs(params[1] / seq.camera.fy - (1 if refine else 1.06)) < 0.01
+        f_want = seq.camera if refine else wrong  # refined back to the truth, or held
+        assert abs(params[0] / f_want.fx - 1) < 0.01 and abs(params[1] / f_want.fy - 1) < 0.01
         assert params[2] == pytest.approx(wrong.cx + 0.5) and params[3] == pytest.approx(wrong.cy + 0.5)
         ate[refine] = _keyframe_ate(seq, submaps, world)
     assert ate[True] < 0.003 * extent, (ate, extent)
