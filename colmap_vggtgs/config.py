@@ -1,7 +1,8 @@
 """Settings: nested dataclasses whose defaults are the paper's values.
 
 ``Settings.from_preset("default")`` gives the named preset a run starts from (``default``:
-budgets and working size measured best on real data; ``paper``: the dataclass defaults); ``settings.merged(dict)``
+budgets and working size measured best on real data; ``accurate``: ``default`` plus the global
+keyframe bundle adjustment; ``paper``: the dataclass defaults); ``settings.merged(dict)``
 applies overrides (from ``--config file.yaml`` or CLI flags) with validation;
 ``settings.to_yaml()`` is what a run writes to ``OUT/config.yaml``.
 Each field's comment is its documentation.
@@ -262,6 +263,10 @@ class GlobalBASettings:
 
     enabled: bool = False  # opt-in (--set global_ba.enabled=true)
     neighbours: int = 10  # match each keyframe with this many following keyframes
+    # ... and with up to this many later ones that see the same scene (revisits; fr1/rpy's submaps:
+    # all-frame ATE 2.31 cm without, 2.03 cm with 10, 2.00 cm with 20)
+    covisible_pairs: int = 20
+    covisible_overlap: float = 0.5  # ... each seeing at least this share of the other's view
     max_features: int = 4096  # SIFT features per keyframe (at the input resolution)
     rounds: int = 3  # bundle adjustment rounds (each: adjust, filter, re-triangulate, adjust, filter)
     loss_scale: float = 1.0  # soft-L1 loss scale (px)
@@ -282,6 +287,10 @@ class GlobalBASettings:
     # keyframe ATE 3.16 -> 2.53 cm with it, 3.07 cm without; on its first 300 frames 3.60 -> 3.45 cm
     # with it, 3.30 cm without (README)
     refine_calibration: bool = True
+    # keep every pose on its submap's re-anchored transform; off, the keyframes take their
+    # adjusted poses and the other frames follow them (tracking.follow_keyframes); the Gaussians
+    # stay rigid either way
+    rigid_submaps: bool = False
 
     def validate(self) -> None:
         _check(self.neighbours >= 1 and self.max_features >= 100 and self.rounds >= 1,
@@ -290,6 +299,8 @@ class GlobalBASettings:
                "global_ba.loss_scale and filter_max_reprojection_error must be > 0, initial_tolerance >= 1")
         _check(0 < self.min_registered <= 1 and self.min_keyframes >= 3,
                "global_ba.min_registered must be in (0, 1], min_keyframes >= 3")
+        _check(self.covisible_pairs >= 0 and 0 < self.covisible_overlap <= 1,
+               "global_ba.covisible_pairs must be >= 0 and covisible_overlap in (0, 1]")
 
 
 @dataclass
@@ -422,6 +433,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     "paper": {},  # the paper's hyper-parameters (the dataclass defaults): 640 px, 550 BA iterations
 }
+# ``accurate``: the default preset plus the global keyframe BA (not in the paper), Ceres on every
+# core: the run is some 4x longer (README, known limits)
+PRESETS["accurate"] = {**PRESETS["default"],
+                       "global_ba": {"enabled": True, "deterministic": False}}
 
 
 def parse_set_items(items, default_section: Optional[str] = None) -> dict[str, dict[str, Any]]:

@@ -254,7 +254,9 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         if settings.global_ba.enabled:
             runfolder.update_state(out_dir, stage="global_ba")
             with timer.stage("global_ba"):
-                world_from_submap = _global_ba(submaps, world_from_submap, source, settings, align_report)
+                world_from_submap, adjusted = _global_ba(submaps, world_from_submap, source, settings, align_report)
+        else:
+            adjusted = {}
 
         # 5. every-frame poses ------------------------------------------------------------------
         runfolder.update_state(out_dir, stage="tracking")
@@ -265,7 +267,7 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
                 tracker.close()
                 timer.timings["tracking_ahead_task_total"] = tracker.busy_seconds
             cam_from_world, kf_cam_from_world, kf_indices = _all_frame_poses(
-                frames, source, submaps, world_from_submap, settings, device, progress, interior)
+                frames, source, submaps, world_from_submap, settings, device, progress, interior, adjusted)
 
         # 6. export --------------------------------------------------------------------------
         runfolder.update_state(out_dir, stage="export")
@@ -706,23 +708,26 @@ def _align_submaps(submaps: list[SubmapResult], source, settings: Settings, devi
 
 
 def _global_ba(submaps, world_from_submap, source, settings: Settings, align_report: dict):
-    """world_from_submap re-anchored on a global keyframe bundle adjustment (align.global_ba);
+    """world_from_submap re-anchored on a global keyframe bundle adjustment (align.global_ba)
+    and the adjusted keyframe poses (empty when it did not run or ``global_ba.rigid_submaps``);
     its report goes into ``align_report["global_ba"]``."""
     from .align.global_ba import refine_submap_transforms
     from .finalize import shared_camera
 
     log.info("global keyframe bundle adjustment (global_ba.enabled; SIFT tracks over the keyframes)")
-    world, report = refine_submap_transforms(submaps, world_from_submap, source, shared_camera(submaps),
-                                             settings.global_ba)
+    world, report, adjusted = refine_submap_transforms(submaps, world_from_submap, source, shared_camera(submaps),
+                                                       settings.global_ba)
     align_report["global_ba"] = report
-    return world
+    return world, ({} if settings.global_ba.rigid_submaps else adjusted)
 
 
 def _all_frame_poses(frames, source, submaps, world_from_submap, settings: Settings, device, progress: bool,
-                     interior=None):
+                     interior=None, adjusted=None):
     """cam_from_world [N, 4, 4] for every frame, plus keyframe poses (each keyframe once);
-    ``interior``: the submaps' interior frames tracked earlier (``InteriorTracker.results``)."""
-    from .tracking import keyframe_poses_from_submaps, track_frames
+    ``interior``: the submaps' interior frames tracked earlier (``InteriorTracker.results``);
+    ``adjusted``: the global BA's keyframe poses, which the keyframes take and the other frames
+    follow (``tracking.follow_keyframes``)."""
+    from .tracking import follow_keyframes, keyframe_poses_from_submaps, track_frames
 
     # the overlap keyframe keeps its earlier submap's pose
     kf_pose = keyframe_poses_from_submaps(submaps, world_from_submap, earlier=True)
@@ -731,6 +736,9 @@ def _all_frame_poses(frames, source, submaps, world_from_submap, settings: Setti
     with _progress(progress, len(frames) - len(kf_indices), "tracking") as bar:
         cam_from_world = track_frames(frames, source.load, kf_pose, submaps, world_from_submap,
                                       settings.tracking, device, progress=bar.update, interior=interior)
+    if adjusted:
+        cam_from_world = follow_keyframes(frames, cam_from_world, submaps, world_from_submap, adjusted)
+        kf_pose = {i: adjusted.get(i, T) for i, T in kf_pose.items()}
     kf_cfw = np.stack([kf_pose[i] for i in kf_indices])
     return cam_from_world, kf_cfw, kf_indices
 

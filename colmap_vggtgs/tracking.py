@@ -349,6 +349,45 @@ def track_frames(frames: Sequence[Frame], load_image: Callable[[Frame], np.ndarr
     return out
 
 
+def follow_keyframes(frames: Sequence[Frame], cam_from_world: np.ndarray, submaps: Sequence[SubmapResult],
+                     world_from_submap: Sequence[Sim3], keyframe_poses: Mapping[int, np.ndarray]) -> np.ndarray:
+    """Every frame's world pose after the keyframes moved on their own (the global BA's
+    adjusted ``keyframe_poses``, {frame index: cam_from_world}), each submap no longer rigid.
+
+    ``cam_from_world`` [N, 4, 4]: the poses as tracked, through ``world_from_submap``. A
+    keyframe in ``keyframe_poses`` takes that pose. Any other frame keeps its pose relative to
+    the keyframes of the submap it was tracked in (:func:`submap_for_frame`): to the last one at
+    or before it and the first one after it, the two results interpolated by time (one side
+    alone at a submap's ends); the relative pose is the submap's, so it moves with them as
+    ORB-SLAM's frames move with their reference keyframe. A frame whose submap has no adjusted
+    keyframe keeps its pose.
+    """
+    out = np.array(cam_from_world, np.float64, copy=True)
+    if not keyframe_poses:
+        return out
+    ts = {f.index: f.timestamp for f in frames}
+    rigid = [G.transform_cam_from_world(np.asarray(sm.cam_from_world, np.float64))
+             for sm, G in zip(submaps, world_from_submap)]
+    own = [sorted((int(fi), j) for j, fi in enumerate(sm.frame_indices) if int(fi) in keyframe_poses)
+           for sm in submaps]
+    for pos, fr in enumerate(frames):
+        if fr.index in keyframe_poses:
+            out[pos] = keyframe_poses[fr.index]
+            continue
+        k = submap_for_frame(fr.index, submaps)
+        if not own[k]:
+            continue
+        idx = [fi for fi, _ in own[k]]
+        j = int(np.searchsorted(idx, fr.index, side="right"))
+        sides = [own[k][m] for m in (j - 1, j) if 0 <= m < len(idx)]
+        moved = [out[pos] @ np.linalg.inv(rigid[k][local]) @ keyframe_poses[fi] for fi, local in sides]
+        if len(moved) == 1:
+            out[pos] = moved[0]
+        else:
+            out[pos] = interpolate_pose(moved[0], moved[1], _fraction(fr, sides[0][0], sides[1][0], ts))
+    return out
+
+
 class InteriorTracker:
     """:func:`track_interior` of each finished submap on a background thread, while the other
     windows are still being mapped (a GPU run: this process is otherwise only waiting for its

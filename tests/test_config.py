@@ -28,6 +28,12 @@ def test_presets_and_yaml_round_trip(tmp_path):
     assert Settings.from_yaml(p).input.max_size == default.input.max_size
     p.write_text("ba:\n  iterations: 77\n")
     assert Settings.from_yaml(p).ba.iterations == 77
+    # accurate: the default preset with the global BA on
+    accurate = Settings.from_preset("accurate")
+    assert accurate.global_ba.enabled and not default.global_ba.enabled and not accurate.global_ba.deterministic
+    assert accurate.to_dict()["ba"] == default.to_dict()["ba"] and accurate.input.max_size == default.input.max_size
+    p.write_text(accurate.to_yaml())
+    assert Settings.from_yaml(p).to_dict() == accurate.to_dict()
 
 
 @pytest.mark.parametrize("override,match", [

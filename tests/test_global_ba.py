@@ -74,7 +74,11 @@ def chain():
 
 
 def _keyframe_ate(seq, submaps, world) -> float:
-    kf = keyframe_poses_from_submaps(submaps, world, earlier=True)
+    return _ate(seq, keyframe_poses_from_submaps(submaps, world, earlier=True))
+
+
+def _ate(seq, kf: dict) -> float:
+    """RMSE of the camera centres in ``kf`` ({frame: cam_from_world}) after a Sim(3) fit."""
     idx = sorted(kf)
     c = se3_inverse(np.stack([kf[i] for i in idx]))[:, :3, 3]
     g = se3_inverse(seq.cam_from_world[idx])[:, :3, 3]
@@ -86,7 +90,8 @@ def _keyframe_ate(seq, submaps, world) -> float:
 def test_global_ba_undoes_chain_drift(chain, capfd):
     seq, submaps, truth, drifted = chain
     settings = Settings().merged({"global_ba": {"enabled": True}}).global_ba
-    world, report = refine_submap_transforms(submaps, drifted, _Source(seq.images), seq.camera, settings, threads=2)
+    world, report, adjusted = refine_submap_transforms(submaps, drifted, _Source(seq.images), seq.camera, settings,
+                                                       threads=2)
     err = capfd.readouterr().err  # COLMAP's INFO lines (hundreds) stay off the console
     assert "Triangulating image" not in err and "bundle adjustment" not in err.lower(), err[:500]
     assert report["ran"], report
@@ -103,20 +108,25 @@ def test_global_ba_undoes_chain_drift(chain, capfd):
         assert abs(est.s / gt.s - 1) < 0.03
     # the world frame stays the pose graph's: submap 0 barely moves
     assert _rot_deg(world[0].R.T @ drifted[0].R) < 2.0 and abs(world[0].s / drifted[0].s - 1) < 0.05
+    # the adjusted keyframe poses themselves, in that world: as good as the re-anchored submaps
+    assert sorted(adjusted) == list(range(24)) and _ate(seq, adjusted) < 0.003 * extent
+    kf = keyframe_poses_from_submaps(submaps, world, earlier=True)
+    assert max(np.linalg.norm(se3_inverse(adjusted[i])[:3, 3] - se3_inverse(kf[i])[:3, 3]) for i in kf) < 0.01 * extent
 
 
 def test_global_ba_off_or_failing_keeps_the_pose_graph(chain):
     seq, submaps, _, drifted = chain
-    world, report = refine_submap_transforms(submaps, drifted, _Source(seq.images), seq.camera, GlobalBASettings())
-    assert world == drifted and not report["ran"] and "off" in report["message"]
+    world, report, adjusted = refine_submap_transforms(submaps, drifted, _Source(seq.images), seq.camera,
+                                                       GlobalBASettings())
+    assert world == drifted and not report["ran"] and "off" in report["message"] and adjusted == {}
 
     class Broken(_Source):
         def load_original(self, i):
             raise OSError("unreadable frame")
 
-    world, report = refine_submap_transforms(submaps, drifted, Broken(seq.images), seq.camera,
-                                             GlobalBASettings(enabled=True), threads=1)
-    assert world == drifted and not report["ran"] and "unreadable frame" in report["message"]
+    world, report, adjusted = refine_submap_transforms(submaps, drifted, Broken(seq.images), seq.camera,
+                                                       GlobalBASettings(enabled=True), threads=1)
+    assert world == drifted and not report["ran"] and "unreadable frame" in report["message"] and adjusted == {}
 
 
 @pytest.mark.slow
@@ -129,7 +139,7 @@ def test_global_ba_refines_a_wrong_focal_length(chain):
     ate = {}
     for refine in (True, False):
         settings = Settings().merged({"global_ba": {"enabled": True, "refine_calibration": refine}}).global_ba
-        world, report = refine_submap_transforms(submaps, drifted, _Source(seq.images), wrong, settings, threads=2)
+        world, report, _ = refine_submap_transforms(submaps, drifted, _Source(seq.images), wrong, settings, threads=2)
         assert report["ran"], report
         model, params = report["camera"]["model"], report["camera"]["params"]
         assert model == ("OPENCV" if refine else "FULL_OPENCV") and report["camera"]["width"] == seq.camera.width
@@ -139,3 +149,31 @@ def test_global_ba_refines_a_wrong_focal_length(chain):
         ate[refine] = _keyframe_ate(seq, submaps, world)
     assert ate[True] < 0.003 * extent, (ate, extent)
     assert ate[True] < ate[False], ate
+
+
+def test_keyframe_pairs_add_the_revisits():
+    """A camera pans 80 degrees and back over 41 keyframes (2 degrees apart, a wall 2 m away):
+    with ``covisible`` the pairs gain keyframes of the way back that see what a keyframe of the
+    way out saw, and none that look elsewhere."""
+    from colmap_vggtgs.align.global_ba import keyframe_pairs
+    from colmap_vggtgs.camera import Camera
+
+    cam = Camera(320, 240, 250.0, 250.0, 159.5, 119.5)  # 65 degrees across
+    yaw = np.concatenate([np.arange(0, 82, 2), np.arange(78, -2, -2)]).astype(float)  # 0..80..0
+    kf, depths = {}, {}
+    xs, ys = np.meshgrid(np.linspace(0, 319, 8), np.linspace(0, 239, 6))
+    rays = np.stack([(xs.ravel() - cam.cx) / cam.fx, (ys.ravel() - cam.cy) / cam.fy, np.ones(48)], 1)
+    for i, a in enumerate(yaw):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_euler("y", a, degrees=True).as_matrix().T  # cam_from_world
+        kf[i] = T
+        depths[i] = rays * 2.0
+    seq = keyframe_pairs(kf, 5, 0, 0.5, cam, depths)
+    assert seq == [(i, j) for i in range(len(yaw)) for j in range(i + 1, min(len(yaw), i + 6))]
+    pairs = keyframe_pairs(kf, 5, 4, 0.5, cam, depths)
+    extra = [(i, j) for i, j in pairs if j - i > 5]
+    assert set(seq) < set(pairs) and extra
+    assert all(abs(yaw[i] - yaw[j]) < 33 for i, j in extra)  # half the view overlaps: < 32.5 deg apart
+    assert max(j - i for i, j in extra) > 60  # the way back, not only the next keyframes
+    per = np.bincount([i for i, _ in extra], minlength=len(yaw))
+    assert per.max() <= 4 and (per > 0).sum() > 30

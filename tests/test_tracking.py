@@ -10,7 +10,7 @@ from colmap_vggtgs.camera import backproject_depth
 from colmap_vggtgs.config import TrackingSettings
 from colmap_vggtgs.geometry import Sim3, rotation_angle_deg, se3_exp, se3_inverse
 from colmap_vggtgs.tracking import (
-    interpolate_pose, keyframe_poses_from_submaps, refine_poses, submap_for_frame, track_frames)
+    follow_keyframes, interpolate_pose, keyframe_poses_from_submaps, refine_poses, submap_for_frame, track_frames)
 from colmap_vggtgs.types import Frame, Gaussians, SubmapResult
 
 SH_C0 = 0.28209479177387814
@@ -125,6 +125,54 @@ def test_frames_of_a_failed_window_start_from_the_world_keyframes_around_them():
     # the rotation goes smoothly across the gap: no jump where the tracking submap changes
     steps = [rotation_angle_deg(out[i + 1][:3, :3] @ out[i][:3, :3].T) for i in range(4, 20)]
     assert max(steps) < 1.01 * min(steps) + 1e-6
+
+
+def _orbit_pose(deg: float, x: float) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("y", deg, degrees=True).as_matrix()
+    T[:3, 3] = [x, 0.02 * deg, 0]
+    return T
+
+
+def test_frames_follow_their_submaps_adjusted_keyframes():
+    """Two submaps (keyframes 0, 4, 8 and 8, 12, 16) of a known trajectory, every frame posed
+    through its submap's transform. The global BA moves submap 0's keyframes by one rigid motion
+    and submap 1's by another; the frames between follow exactly, a frame keeps its pose
+    relative to its keyframes, and the adjusted keyframes are taken as they are."""
+    from scipy.spatial.transform import Rotation
+
+    truth = np.stack([_orbit_pose(3.0 * i, 0.05 * i) for i in range(17)])
+    G = [Sim3(), Sim3(0.5, Rotation.from_euler("z", 20, degrees=True).as_matrix(), np.array([0.1, 0.2, 0.3]))]
+    spans = [[0, 4, 8], [8, 12, 16]]
+    subs = [_submap_stub(sp, k, G[k].inverse().transform_cam_from_world(truth[sp])) for k, sp in enumerate(spans)]
+    frames = [Frame(i, f"{i}.png", None, float(i)) for i in range(17)]
+    M = [Sim3(1.0, Rotation.from_euler("x", 2, degrees=True).as_matrix(), np.array([0.01, 0, 0])),
+         Sim3(1.0, Rotation.from_euler("y", -3, degrees=True).as_matrix(), np.array([0, 0.02, 0]))]
+    moved = np.stack([M[0 if i < 8 else 1].inverse().transform_cam_from_world(truth[i][None])[0] for i in range(17)])
+    # the overlap keyframe 8 moves with submap 0 (the earlier one, as the trajectory files take it)
+    adjusted = {i: moved[i] if i != 8 else M[0].inverse().transform_cam_from_world(truth[8][None])[0]
+                for i in (0, 4, 8, 12, 16)}
+    out = follow_keyframes(frames, truth, subs, G, adjusted)
+    for i in adjusted:
+        assert np.allclose(out[i], adjusted[i], atol=1e-12)
+    for i in (1, 2, 3, 5, 6, 7):  # between submap 0's keyframes: its motion exactly
+        assert np.allclose(out[i], moved[i], atol=1e-9), i
+    for i in (13, 14, 15):  # between submap 1's keyframes 12 and 16
+        assert np.allclose(out[i], moved[i], atol=1e-9), i
+    # frames 9-11 lie between keyframe 8 (moved with submap 0) and 12 (with submap 1): they blend
+    # the two motions by time, and so lie between the two candidate poses
+    for i in (9, 10, 11):
+        c = se3_inverse(out[i])[:3, 3]
+        a = se3_inverse(M[0].inverse().transform_cam_from_world(truth[i][None])[0])[:3, 3]
+        b = se3_inverse(moved[i])[:3, 3]
+        w = (i - 8) / 4
+        assert np.allclose(c, (1 - w) * a + w * b, atol=1e-9), i
+    # no adjusted keyframe: the poses stay; one in submap 1 only: submap 0's frames stay
+    assert np.array_equal(follow_keyframes(frames, truth, subs, G, {}), truth)
+    out = follow_keyframes(frames, truth, subs, G, {16: moved[16]})
+    assert np.array_equal(out[:8], truth[:8]) and np.allclose(out[13], moved[13], atol=1e-9)
 
 
 def test_track_frames_without_refinement_interpolates_in_world():

@@ -5,7 +5,10 @@ The pose graph sees each pair of consecutive submaps through one shared keyframe
 verified loops), so every link carries that frame's error and the chain drifts like a random
 walk. Feature tracks see every keyframe that observes a scene point, across submaps. This
 stage extracts SIFT features on the keyframes (pycolmap, at the input resolution), matches
-each keyframe with its next ``neighbours`` keyframes, triangulates the matches with the
+each keyframe with its next ``neighbours`` keyframes and with up to ``covisible_pairs`` later
+ones whose views overlap its own under the pose graph's poses (:func:`keyframe_pairs`: the
+revisits that tie far parts of the chain; fr1/rpy's all-frame ATE 2.31 -> 2.03 cm with 20 of
+them), triangulates the matches with the
 pose-graph poses and the run's calibration, and bundle-adjusts the keyframe poses and points
 (with ``refine_calibration`` the shared focal length and OPENCV distortion k1, k2, p1, p2 too,
 the principal point held; a robust loss; COLMAP's filtering and re-triangulation between
@@ -15,13 +18,15 @@ every keyframe at once it lets the tracks bend the chain less (full fr1/rpy: key
 not exported (the submaps keep their own): on fr1/rpy it lies further from the factory camera
 than the run's (focal 538/544 px against 528/520 px; factory 517/517 px).
 
-As in the pose graph, only the G_i change: each submap stays rigid (its Gaussians, local poses
-and calibration are unchanged) and its new G_i is the similarity that best maps its local
-keyframe poses onto the adjusted ones (rotation from the camera orientations, scale and
-translation from the camera centres). The adjusted trajectory is first brought back onto the
-pose graph's world by the same kind of fit over all keyframes, so the world frame does not
-move. Best effort: when any step fails, or too few keyframes take part, the pose graph's
-transforms are kept and the report says why.
+Each submap's Gaussians, local poses and calibration are unchanged; its new G_i is the
+similarity that best maps its local keyframe poses onto the adjusted ones (rotation from the
+camera orientations, scale and translation from the camera centres). The adjusted keyframe
+poses are returned too: the pipeline gives the keyframes those and lets the other frames
+follow them (``tracking.follow_keyframes``; ``rigid_submaps`` keeps every pose on the G_i
+instead: fr1/rpy's all-frame ATE 2.53 cm against 2.03 cm). The adjusted trajectory is first
+brought back onto the pose graph's world by the same kind of fit over all keyframes, so the
+world frame does not move. Best effort: when any step fails, or too few keyframes take part,
+the pose graph's transforms are kept and the report says why.
 """
 
 from __future__ import annotations
@@ -77,26 +82,28 @@ def fit_similarity(local_cam_from_world: np.ndarray, target_cam_from_world: np.n
 
 
 def refine_submap_transforms(submaps: Sequence[SubmapResult], world_from_submap: Sequence[Sim3], source,
-                             camera: Camera, settings: GlobalBASettings, *,
-                             threads: Optional[int] = None) -> tuple[list[Sim3], dict[str, Any]]:
+                             camera: Camera, settings: GlobalBASettings, *, threads: Optional[int] = None
+                             ) -> tuple[list[Sim3], dict[str, Any], dict[int, np.ndarray]]:
     """New ``world_from_submap`` from a global bundle adjustment of the keyframes.
 
     ``source``: has ``load_original(frame_index) -> uint8 RGB [H, W, 3]`` and
     ``original_size`` (W, H); ``camera``: the run's shared camera (any resolution of the
     input's aspect ratio, OpenCV convention); it is scaled to the input resolution.
-    Returns the transforms (the input ones when the stage is off or fails) and a report dict.
+    Returns the transforms (the input ones when the stage is off or fails), a report dict and
+    the adjusted keyframe poses, {frame index: world cam_from_world} (empty when the stage did
+    not run; in the pose graph's world frame, as the transforms are).
     """
     world = list(world_from_submap)
     report: dict[str, Any] = {"ran": False}
     if not settings.enabled:
         report["message"] = "off (global_ba.enabled)"
-        return world, report
+        return world, report, {}
 
-    def keep(message: str, level: int = logging.WARNING) -> tuple[list[Sim3], dict[str, Any]]:
+    def keep(message: str, level: int = logging.WARNING) -> tuple[list[Sim3], dict[str, Any], dict]:
         """The pose graph's transforms, and why."""
         report["message"] = message
         log.log(level, "global BA %s", message)
-        return world, report
+        return world, report, {}
 
     kf = keyframe_poses_from_submaps(submaps, world, earlier=True)
     if len(submaps) < 2 or len(kf) < settings.min_keyframes:
@@ -104,8 +111,10 @@ def refine_submap_transforms(submaps: Sequence[SubmapResult], world_from_submap:
                     logging.INFO)
     t0 = time.perf_counter()
     try:
+        pairs = keyframe_pairs(kf, settings.neighbours, settings.covisible_pairs, settings.covisible_overlap,
+                               camera, _keyframe_depths(submaps, world))
         with tempfile.TemporaryDirectory(prefix="colmap_vggtgs_gba_") as tmp:
-            adjusted, stats = _adjust(kf, source, camera, settings, Path(tmp), threads)
+            adjusted, stats = _adjust(kf, pairs, source, camera, settings, Path(tmp), threads)
     except Exception as e:  # noqa: BLE001 - best effort: the pose graph's result stands
         return keep(f"failed ({type(e).__name__}: {e}); keeping the pose graph's transforms")
     report.update(stats)
@@ -135,16 +144,89 @@ def refine_submap_transforms(submaps: Sequence[SubmapResult], world_from_submap:
             continue
         new.append(fit)
         moved.append(_difference(G, fit, sm))
+    rank = {fi: k for k, fi in enumerate(sorted(kf))}
+    report["covisible_pairs"] = sum(1 for a, b in pairs if rank[b] - rank[a] > settings.neighbours)
     report["ran"] = True
     report["submaps_refit"] = sum(m is not None for m in moved)
     report["per_submap"] = [{"submap": int(sm.index), **(m or {"refit": False})} for sm, m in zip(submaps, moved)]
-    report["message"] = (f"{len(common)} keyframes, {stats['points']} points (mean track {stats['mean_track_length']:.1f}), "
+    report["message"] = (f"{len(common)} keyframes, {len(pairs)} pairs ({report['covisible_pairs']} covisible), "
+                         f"{stats['points']} points (mean track {stats['mean_track_length']:.1f}), "
                          f"reprojection error {stats['initial_reprojection_error']:.2f} -> "
                          f"{stats['reprojection_error']:.2f} px; {report['submaps_refit']} of {len(submaps)} "
                          f"submaps re-anchored in {report['seconds']:.1f} s "
                          f"({', '.join(f'{k} {v:.1f}' for k, v in stats['phase_seconds'].items())})")
     log.info("global BA: %s", report["message"])
-    return new, report
+    return new, report, adjusted
+
+
+def keyframe_pairs(kf: dict[int, np.ndarray], neighbours: int, covisible: int, min_overlap: float,
+                   camera: Camera, depths: dict[int, np.ndarray]) -> list[tuple[int, int]]:
+    """The keyframe pairs to match, as (earlier, later) frame indices: each keyframe with its next
+    ``neighbours`` keyframes, plus up to ``covisible`` more that see the same scene.
+
+    Two keyframes see the same scene when at least ``min_overlap`` of each one's view, its
+    pixels back-projected with their depth (``depths``: {frame index: [P, 3] points in that
+    camera's frame, world units}), falls inside the other's image in front of it. The extra
+    pairs reach across the sequence (a revisit, a loop), so that feature tracks tie keyframes
+    that the chain of consecutive ones links only through many steps; they are spread evenly
+    over the candidates in sequence order, not the nearest ones.
+    """
+    order = sorted(kf)
+    pairs = {(order[a], order[b]) for a in range(len(order))
+             for b in range(a + 1, min(len(order), a + 1 + neighbours))}
+    have = [fi for fi in order if fi in depths and len(depths[fi])]
+    if covisible <= 0 or len(have) < 2:
+        return sorted(pairs)
+    rank = {fi: k for k, fi in enumerate(order)}
+    cfw = np.stack([kf[fi] for fi in have])
+    wfc = se3_inverse(cfw)
+    K = camera.K()
+    W, H = camera.width, camera.height
+    overlap = np.zeros((len(have), len(have)))
+    for a, fi in enumerate(have):
+        pts = depths[fi] @ wfc[a, :3, :3].T + wfc[a, :3, 3]  # [P, 3] world
+        cam = np.einsum("kij,pj->kpi", cfw[:, :3, :3], pts) + cfw[:, None, :3, 3]  # [K, P, 3]
+        z = cam[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = K[0, 0] * cam[..., 0] / z + K[0, 2]
+            v = K[1, 1] * cam[..., 1] / z + K[1, 2]
+        inside = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        overlap[a] = inside.mean(1)
+    overlap = np.minimum(overlap, overlap.T)
+    for a, fi in enumerate(have):
+        cand = [fj for b, fj in enumerate(have)
+                if rank[fj] - rank[fi] > neighbours and overlap[a, b] >= min_overlap]
+        if not cand:
+            continue
+        take = np.unique(np.round(np.linspace(0, len(cand) - 1, min(covisible, len(cand)))).astype(int))
+        pairs.update((fi, cand[k]) for k in take)
+    return sorted(pairs)
+
+
+def _keyframe_depths(submaps: Sequence[SubmapResult], world_from_submap: Sequence[Sim3],
+                     grid: tuple[int, int] = (16, 12)) -> dict[int, np.ndarray]:
+    """Each keyframe's view as points in its camera frame (world units): a ``grid`` of pixels
+    back-projected with the submap's rendered depth (pixels without depth left out); the
+    overlap keyframe from its earlier submap, as in :func:`keyframe_poses_from_submaps`."""
+    out: dict[int, np.ndarray] = {}
+    for sm, G in zip(submaps, world_from_submap):
+        depth = np.asarray(getattr(sm, "depth", None))
+        if depth.ndim != 3 or len(depth) != len(sm.frame_indices):
+            continue
+        h, w = depth.shape[1:]
+        xs = (np.arange(grid[0]) + 0.5) * w / grid[0]
+        ys = (np.arange(grid[1]) + 0.5) * h / grid[1]
+        px = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2)
+        cam = sm.camera if (w, h) == (sm.camera.width, sm.camera.height) else sm.camera.scaled(w, h)
+        xy = cam.unproject(px)
+        rays = np.concatenate([xy, np.ones_like(xy[:, :1])], axis=1)  # z = 1: depth is z-depth
+        for k, fi in enumerate(sm.frame_indices):
+            if int(fi) in out:
+                continue
+            d = depth[k][px[:, 1].astype(int), px[:, 0].astype(int)]
+            ok = np.isfinite(d) & (d > 0)
+            out[int(fi)] = (rays[ok] * d[ok, None] * G.s).astype(np.float64)
+    return out
 
 
 def _difference(old: Sim3, new: Sim3, sm: SubmapResult) -> dict[str, Any]:
@@ -155,8 +237,8 @@ def _difference(old: Sim3, new: Sim3, sm: SubmapResult) -> dict[str, Any]:
             "scale_ratio": float(new.s / old.s)}
 
 
-def _adjust(kf: dict[int, np.ndarray], source, camera: Camera, settings: GlobalBASettings, work: Path,
-            threads: Optional[int]) -> tuple[dict[int, np.ndarray], dict[str, Any]]:
+def _adjust(kf: dict[int, np.ndarray], frame_pairs: Sequence[tuple[int, int]], source, camera: Camera,
+            settings: GlobalBASettings, work: Path, threads: Optional[int]) -> tuple[dict[int, np.ndarray], dict[str, Any]]:
     """Features, matches, triangulation and bundle adjustment in ``work``; the adjusted
     ``cam_from_world`` by frame index (registered keyframes only) and statistics."""
     import cv2
@@ -199,8 +281,7 @@ def _adjust(kf: dict[int, np.ndarray], source, camera: Camera, settings: GlobalB
                                   camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                                   extraction_options=extraction, device=pycolmap.Device.cpu)
         seconds["features"] = time.perf_counter() - tic - sum(seconds.values())
-        pairs = [(names[order[a]], names[order[b]]) for a in range(len(order))
-                 for b in range(a + 1, min(len(order), a + 1 + settings.neighbours))]
+        pairs = [(names[a], names[b]) for a, b in frame_pairs]
         (work / "pairs.txt").write_text("".join(f"{a} {b}\n" for a, b in pairs))
         matching = pycolmap.FeatureMatchingOptions()
         matching.num_threads = nthreads
