@@ -376,3 +376,54 @@ def test_a_gpu_run_tracks_ahead_and_starts_its_export_early(sequence_folder, tmp
     assert "export_start" in state["timings"]
     metrics = evaluate(out, images / "groundtruth.txt", echo=False)
     assert metrics["ate_rmse_m"] < 0.03 * metrics["gt_extent_m"], metrics
+
+
+@pytest.mark.slow
+def test_global_ba_end_to_end_with_a_failed_window(tmp_path):
+    """The global BA in a run whose second window fails: the submaps' keyframes are adjusted,
+    every frame is posed (the failed window's frames tracked in a neighbouring submap, then
+    following its keyframes), and the trajectory is more accurate than without the stage."""
+    from colmap_vggtgs.errors import FrontendError
+    from colmap_vggtgs.eval.trajectory import ate
+    from colmap_vggtgs.frontend.synthetic import GroundTruthFrontend
+    from colmap_vggtgs.geometry import se3_inverse
+    from colmap_vggtgs.io.tum import read_tum
+    from colmap_vggtgs.pipeline import reconstruct
+    from colmap_vggtgs.synthetic import make_sequence
+
+    seq = make_sequence(num_frames=24, width=320, height=240, trajectory="orbit", supersample=1)
+    images = seq.write(tmp_path / "images")
+    gt = GroundTruthFrontend(seq, runner.PERTURB)
+
+    class FailSecondWindow:
+        name = "synthetic"
+
+        def __init__(self):
+            self.calls = 0
+
+        def infer(self, frames, imgs):
+            self.calls += 1
+            if self.calls == 2:
+                raise FrontendError("textureless window (injected)")
+            return gt.infer(frames, imgs)
+
+    cheap = runner.settings().merged({"ba": {"iterations": 8, "densify_from": 100}, "tracking": {"iterations": 5}})
+    world_from_cam = se3_inverse(seq.cam_from_world)
+    extent = np.ptp(world_from_cam[:, :3, 3], axis=0).max()
+    errors = {}
+    for on in (False, True):
+        out = tmp_path / f"out_{on}"
+        reconstruct(images, out, cheap.merged({"global_ba": {"enabled": on}}), progress=False,
+                    frontend=FailSecondWindow())
+        stamps, est = read_tum(out / "trajectory.tum")
+        assert len(stamps) == 24
+        errors[on] = ate(est, world_from_cam)[0]
+    summary = json.loads((out / "summary.json").read_text())
+    report = summary["alignment"]["global_ba"]
+    assert report["ran"], report
+    failed = [d for d in summary["degenerate"] if d["status"] == "failed"]
+    assert failed and failed[0]["submap"] == 1
+    held = len([ln for ln in (out / "keyframes.tum").read_text().splitlines() if ln and ln[0] != "#"])
+    assert report["keyframes_adjusted"] == held and report["submaps_refit"] == 2, report
+    # measured: 0.0262 -> 0.0231 on an extent of 0.8 (the run is deterministic)
+    assert errors[True] < 0.95 * errors[False] and errors[True] < 0.03 * extent, (errors, extent)
