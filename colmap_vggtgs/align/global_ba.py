@@ -7,7 +7,7 @@ walk. Feature tracks see every keyframe that observes a scene point, across subm
 stage extracts SIFT features on the keyframes (pycolmap, at the input resolution), matches
 each keyframe with its next ``neighbours`` keyframes and with up to ``covisible_pairs`` later
 ones whose views overlap its own under the pose graph's poses (:func:`keyframe_pairs`: the
-revisits that tie far parts of the chain; fr1/rpy's all-frame ATE 2.31 -> 2.03 cm with 20 of
+revisits that tie far parts of the chain; fr1/rpy's all-frame ATE 2.31 -> 2.00 cm with 20 of
 them), triangulates the matches with the
 pose-graph poses and the run's calibration, and bundle-adjusts the keyframe poses and points
 (with ``refine_calibration`` the shared focal length and OPENCV distortion k1, k2, p1, p2 too,
@@ -23,7 +23,7 @@ similarity that best maps its local keyframe poses onto the adjusted ones (rotat
 camera orientations, scale and translation from the camera centres). The adjusted keyframe
 poses are returned too: the pipeline gives the keyframes those and lets the other frames
 follow them (``tracking.follow_keyframes``; ``rigid_submaps`` keeps every pose on the G_i
-instead: fr1/rpy's all-frame ATE 2.53 cm against 2.03 cm). The adjusted trajectory is first
+instead: fr1/rpy's all-frame ATE 2.53 cm against 2.00 cm). The adjusted trajectory is first
 brought back onto the pose graph's world by the same kind of fit over all keyframes, so the
 world frame does not move. Best effort: when any step fails, or too few keyframes take part,
 the pose graph's transforms are kept and the report says why.
