@@ -434,7 +434,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},  # the paper's hyper-parameters (the dataclass defaults): 640 px, 550 BA iterations
 }
 # ``accurate``: the default preset plus the global keyframe BA (not in the paper), Ceres on every
-# core: the run is some 4x longer (README, known limits)
+# core: fr1/rpy on the 2-core CPU in 25.6 min (the BA 5.4 of them), ATE 0.0205 m against the
+# default's 0.0345 m (README, known limits)
 PRESETS["accurate"] = {**PRESETS["default"],
                        "global_ba": {"enabled": True, "deterministic": False}}
 
