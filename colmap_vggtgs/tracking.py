@@ -30,7 +30,7 @@ import torch
 from .background import TimedWorker
 from .camera import Camera
 from .config import TrackingSettings
-from .geometry import Sim3
+from .geometry import Sim3, se3_inverse
 from .types import Frame, Gaussians, SubmapResult
 
 log = logging.getLogger(__name__)
@@ -366,8 +366,9 @@ def follow_keyframes(frames: Sequence[Frame], cam_from_world: np.ndarray, submap
     if not keyframe_poses:
         return out
     ts = {f.index: f.timestamp for f in frames}
-    rigid = [G.transform_cam_from_world(np.asarray(sm.cam_from_world, np.float64))
-             for sm, G in zip(submaps, world_from_submap)]
+    # each submap's keyframes as posed through world_from_submap, inverted once
+    inv_rigid = [se3_inverse(G.transform_cam_from_world(np.asarray(sm.cam_from_world, np.float64)))
+                 for sm, G in zip(submaps, world_from_submap)]
     own = [sorted((int(fi), j) for j, fi in enumerate(sm.frame_indices) if int(fi) in keyframe_poses)
            for sm in submaps]
     for pos, fr in enumerate(frames):
@@ -380,7 +381,7 @@ def follow_keyframes(frames: Sequence[Frame], cam_from_world: np.ndarray, submap
         idx = [fi for fi, _ in own[k]]
         j = int(np.searchsorted(idx, fr.index, side="right"))
         sides = [own[k][m] for m in (j - 1, j) if 0 <= m < len(idx)]
-        moved = [out[pos] @ np.linalg.inv(rigid[k][local]) @ keyframe_poses[fi] for fi, local in sides]
+        moved = [out[pos] @ inv_rigid[k][local] @ keyframe_poses[fi] for fi, local in sides]
         if len(moved) == 1:
             out[pos] = moved[0]
         else:

@@ -180,17 +180,14 @@ def keyframe_pairs(kf: dict[int, np.ndarray], neighbours: int, covisible: int, m
     rank = {fi: k for k, fi in enumerate(order)}
     cfw = np.stack([kf[fi] for fi in have])
     wfc = se3_inverse(cfw)
-    K = camera.K()
-    W, H = camera.width, camera.height
+    pinhole = camera.pinhole()
     overlap = np.zeros((len(have), len(have)))
     for a, fi in enumerate(have):
         pts = depths[fi] @ wfc[a, :3, :3].T + wfc[a, :3, 3]  # [P, 3] world
         cam = np.einsum("kij,pj->kpi", cfw[:, :3, :3], pts) + cfw[:, None, :3, 3]  # [K, P, 3]
-        z = cam[..., 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = K[0, 0] * cam[..., 0] / z + K[0, 2]
-            v = K[1, 1] * cam[..., 1] / z + K[1, 2]
-        inside = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        px, valid = pinhole.project(cam)
+        inside = valid & (px[..., 0] >= 0) & (px[..., 0] < camera.width) & (px[..., 1] >= 0) & \
+            (px[..., 1] < camera.height)
         overlap[a] = inside.mean(1)
     overlap = np.minimum(overlap, overlap.T)
     for a, fi in enumerate(have):
@@ -204,28 +201,28 @@ def keyframe_pairs(kf: dict[int, np.ndarray], neighbours: int, covisible: int, m
 
 
 def _keyframe_depths(submaps: Sequence[SubmapResult], world_from_submap: Sequence[Sim3],
-                     grid: tuple[int, int] = (16, 12)) -> dict[int, np.ndarray]:
-    """Each keyframe's view as points in its camera frame (world units): a ``grid`` of pixels
-    back-projected with the submap's rendered depth (pixels without depth left out); the
-    overlap keyframe from its earlier submap, as in :func:`keyframe_poses_from_submaps`."""
+                     samples: int = 16) -> dict[int, np.ndarray]:
+    """Each keyframe's view as points in its camera frame (world units): its rendered depth
+    back-projected on a grid of about ``samples`` pixels across (pixels without depth left
+    out); the overlap keyframe from its earlier submap, as in :func:`keyframe_poses_from_submaps`."""
+    import torch
+
+    from ..camera import backproject_depth
+
     out: dict[int, np.ndarray] = {}
     for sm, G in zip(submaps, world_from_submap):
         depth = np.asarray(getattr(sm, "depth", None))
         if depth.ndim != 3 or len(depth) != len(sm.frame_indices):
             continue
         h, w = depth.shape[1:]
-        xs = (np.arange(grid[0]) + 0.5) * w / grid[0]
-        ys = (np.arange(grid[1]) + 0.5) * h / grid[1]
-        px = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2)
         cam = sm.camera if (w, h) == (sm.camera.width, sm.camera.height) else sm.camera.scaled(w, h)
-        xy = cam.unproject(px)
-        rays = np.concatenate([xy, np.ones_like(xy[:, :1])], axis=1)  # z = 1: depth is z-depth
+        params = torch.as_tensor(cam.params())
         for k, fi in enumerate(sm.frame_indices):
             if int(fi) in out:
                 continue
-            d = depth[k][px[:, 1].astype(int), px[:, 0].astype(int)]
-            ok = np.isfinite(d) & (d > 0)
-            out[int(fi)] = (rays[ok] * d[ok, None] * G.s).astype(np.float64)
+            P = backproject_depth(torch.as_tensor(depth[k]), params, max(1, w // samples)).reshape(-1, 3).numpy()
+            ok = np.isfinite(P[:, 2]) & (P[:, 2] > 0)
+            out[int(fi)] = P[ok] * G.s
     return out
 
 
