@@ -359,8 +359,11 @@ def follow_keyframes(frames: Sequence[Frame], cam_from_world: np.ndarray, submap
     the keyframes of the submap it was tracked in (:func:`submap_for_frame`): to the last one at
     or before it and the first one after it, the two results interpolated by time (one side
     alone at a submap's ends); the relative pose is the submap's, so it moves with them as
-    ORB-SLAM's frames move with their reference keyframe. A frame whose submap has no adjusted
-    keyframe keeps its pose.
+    ORB-SLAM's frames move with their reference keyframe. A frame outside the span of its
+    submap's adjusted keyframes (a failed window's frames, or a window whose last keyframes were
+    dropped) takes as the other side the sequence's adjusted keyframe on that side, through that
+    keyframe's own submap (the earliest that holds it), so a gap blends the corrections of both
+    its ends. A frame whose submap has no adjusted keyframe keeps its pose.
     """
     out = np.array(cam_from_world, np.float64, copy=True)
     if not keyframe_poses:
@@ -371,6 +374,11 @@ def follow_keyframes(frames: Sequence[Frame], cam_from_world: np.ndarray, submap
                  for sm, G in zip(submaps, world_from_submap)]
     own = [sorted((int(fi), j) for j, fi in enumerate(sm.frame_indices) if int(fi) in keyframe_poses)
            for sm in submaps]
+    holder: dict[int, tuple[int, int]] = {}  # adjusted keyframe -> (earliest submap holding it, local index)
+    for k in sorted(range(len(submaps)), key=lambda k: int(submaps[k].index)):
+        for fi, j in own[k]:
+            holder.setdefault(fi, (k, j))
+    later = sorted(holder)
     for pos, fr in enumerate(frames):
         if fr.index in keyframe_poses:
             out[pos] = keyframe_poses[fr.index]
@@ -380,8 +388,14 @@ def follow_keyframes(frames: Sequence[Frame], cam_from_world: np.ndarray, submap
             continue
         idx = [fi for fi, _ in own[k]]
         j = int(np.searchsorted(idx, fr.index, side="right"))
-        sides = [own[k][m] for m in (j - 1, j) if 0 <= m < len(idx)]
-        moved = [out[pos] @ inv_rigid[k][local] @ keyframe_poses[fi] for fi, local in sides]
+        sides = [(fi, k, local) for fi, local in (own[k][m] for m in (j - 1, j) if 0 <= m < len(idx))]
+        # outside the span of the submap's adjusted keyframes: the sequence's neighbour on that side
+        nxt = int(np.searchsorted(later, fr.index, side="right"))
+        if j == len(idx) and nxt < len(later):
+            sides.append((later[nxt],) + holder[later[nxt]])
+        elif j == 0 and nxt > 0:
+            sides.insert(0, (later[nxt - 1],) + holder[later[nxt - 1]])
+        moved = [out[pos] @ inv_rigid[m][local] @ keyframe_poses[fi] for fi, m, local in sides]
         if len(moved) == 1:
             out[pos] = moved[0]
         else:

@@ -174,6 +174,23 @@ def test_frames_follow_their_submaps_adjusted_keyframes():
     out = follow_keyframes(frames, truth, subs, G, {16: moved[16]})
     assert np.array_equal(out[:8], truth[:8]) and np.allclose(out[13], moved[13], atol=1e-9)
 
+    # a failed window between them: submap 1 holds keyframes 12 and 16 only, and frames 9-11 were
+    # tracked in submap 0, past its last keyframe. They blend submap 0's motion (through keyframe
+    # 8) with submap 1's (through keyframe 12, the sequence's next), by time; one side alone would
+    # leave a jump at keyframe 12
+    subs = [subs[0], _submap_stub([12, 16], 1, G[1].inverse().transform_cam_from_world(truth[[12, 16]]))]
+    adjusted = {i: M[0 if i <= 8 else 1].inverse().transform_cam_from_world(truth[i][None])[0]
+                for i in (0, 4, 8, 12, 16)}
+    out = follow_keyframes(frames, truth, subs, G, adjusted)
+    for i in (9, 10, 11):
+        c = se3_inverse(out[i])[:3, 3]
+        a = se3_inverse(M[0].inverse().transform_cam_from_world(truth[i][None])[0])[:3, 3]
+        b = se3_inverse(moved[i])[:3, 3]
+        w = (i - 8) / 4
+        assert np.linalg.norm(a - b) > 0.01 and np.allclose(c, (1 - w) * a + w * b, atol=1e-9), i
+    for i in (13, 14, 15):
+        assert np.allclose(out[i], moved[i], atol=1e-9), i
+
 
 def test_track_frames_without_refinement_interpolates_in_world():
     """With tracking disabled every non-keyframe gets the interpolated pose, keyframes their
