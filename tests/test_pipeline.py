@@ -425,5 +425,5 @@ def test_global_ba_end_to_end_with_a_failed_window(tmp_path):
     assert failed and failed[0]["submap"] == 1
     held = len([ln for ln in (out / "keyframes.tum").read_text().splitlines() if ln and ln[0] != "#"])
     assert report["keyframes_adjusted"] == held and report["submaps_refit"] == 2, report
-    # measured: 0.0262 -> 0.0231 on an extent of 0.8 (the run is deterministic)
+    # measured: 0.0262 -> 0.0225 on an extent of 0.8 (deterministic; 0.0231 with the gap followed one-sided)
     assert errors[True] < 0.95 * errors[False] and errors[True] < 0.03 * extent, (errors, extent)
