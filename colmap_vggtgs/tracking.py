@@ -379,6 +379,7 @@ def follow_keyframes(frames: Sequence[Frame], cam_from_world: np.ndarray, submap
         for fi, j in own[k]:
             holder.setdefault(fi, (k, j))
     later = sorted(holder)
+    own_idx = [[fi for fi, _ in o] for o in own]
     for pos, fr in enumerate(frames):
         if fr.index in keyframe_poses:
             out[pos] = keyframe_poses[fr.index]
@@ -386,7 +387,7 @@ def follow_keyframes(frames: Sequence[Frame], cam_from_world: np.ndarray, submap
         k = submap_for_frame(fr.index, submaps)
         if not own[k]:
             continue
-        idx = [fi for fi, _ in own[k]]
+        idx = own_idx[k]
         j = int(np.searchsorted(idx, fr.index, side="right"))
         sides = [(fi, k, local) for fi, local in (own[k][m] for m in (j - 1, j) if 0 <= m < len(idx))]
         # outside the span of the submap's adjusted keyframes: the sequence's neighbour on that side

@@ -235,7 +235,8 @@ def _difference(old: Sim3, new: Sim3, sm: SubmapResult) -> dict[str, Any]:
 
 
 def _adjust(kf: dict[int, np.ndarray], frame_pairs: Sequence[tuple[int, int]], source, camera: Camera,
-            settings: GlobalBASettings, work: Path, threads: Optional[int]) -> tuple[dict[int, np.ndarray], dict[str, Any]]:
+            settings: GlobalBASettings, work: Path, threads: Optional[int]
+            ) -> tuple[dict[int, np.ndarray], dict[str, Any]]:
     """Features, matches, triangulation and bundle adjustment in ``work``; the adjusted
     ``cam_from_world`` by frame index (registered keyframes only) and statistics."""
     import cv2
