@@ -363,7 +363,9 @@ def follow_keyframes(frames: Sequence[Frame], cam_from_world: np.ndarray, submap
     submap's adjusted keyframes (a failed window's frames, or a window whose last keyframes were
     dropped) takes as the other side the sequence's adjusted keyframe on that side, through that
     keyframe's own submap (the earliest that holds it), so a gap blends the corrections of both
-    its ends. A frame whose submap has no adjusted keyframe keeps its pose.
+    its ends. An adjusted frame that no submap holds (a failed window's keyframe, registered by
+    the global BA) is a side too where it is nearer, through its own tracked pose. A frame whose
+    submap has no adjusted keyframe keeps its pose.
     """
     out = np.array(cam_from_world, np.float64, copy=True)
     if not keyframe_poses:
@@ -374,11 +376,17 @@ def follow_keyframes(frames: Sequence[Frame], cam_from_world: np.ndarray, submap
                  for sm, G in zip(submaps, world_from_submap)]
     own = [sorted((int(fi), j) for j, fi in enumerate(sm.frame_indices) if int(fi) in keyframe_poses)
            for sm in submaps]
-    holder: dict[int, tuple[int, int]] = {}  # adjusted keyframe -> (earliest submap holding it, local index)
+    # an adjusted frame -> its inverted pose as tracked: through the earliest submap holding it,
+    # or its own tracked pose where no submap holds it
+    ref: dict[int, np.ndarray] = {}
     for k in sorted(range(len(submaps)), key=lambda k: int(submaps[k].index)):
         for fi, j in own[k]:
-            holder.setdefault(fi, (k, j))
-    later = sorted(holder)
+            ref.setdefault(fi, inv_rigid[k][j])
+    held = sorted(ref)
+    pos_of = {fr.index: pos for pos, fr in enumerate(frames)}
+    loose = sorted(fi for fi in keyframe_poses if fi not in ref and fi in pos_of)
+    for fi in loose:
+        ref[fi] = se3_inverse(np.asarray(cam_from_world[pos_of[fi]], np.float64))
     own_idx = [[fi for fi, _ in o] for o in own]
     for pos, fr in enumerate(frames):
         if fr.index in keyframe_poses:
@@ -389,14 +397,23 @@ def follow_keyframes(frames: Sequence[Frame], cam_from_world: np.ndarray, submap
             continue
         idx = own_idx[k]
         j = int(np.searchsorted(idx, fr.index, side="right"))
-        sides = [(fi, k, local) for fi, local in (own[k][m] for m in (j - 1, j) if 0 <= m < len(idx))]
+        sides = [(fi, inv_rigid[k][local]) for fi, local in (own[k][m] for m in (j - 1, j) if 0 <= m < len(idx))]
         # outside the span of the submap's adjusted keyframes: the sequence's neighbour on that side
-        nxt = int(np.searchsorted(later, fr.index, side="right"))
-        if j == len(idx) and nxt < len(later):
-            sides.append((later[nxt],) + holder[later[nxt]])
+        nxt = int(np.searchsorted(held, fr.index, side="right"))
+        if j == len(idx) and nxt < len(held):
+            sides.append((held[nxt], ref[held[nxt]]))
         elif j == 0 and nxt > 0:
-            sides.insert(0, (later[nxt - 1],) + holder[later[nxt - 1]])
-        moved = [out[pos] @ inv_rigid[m][local] @ keyframe_poses[fi] for fi, m, local in sides]
+            sides.insert(0, (held[nxt - 1], ref[held[nxt - 1]]))
+        if loose:  # a nearer adjusted frame outside every submap takes that side's place
+            m = int(np.searchsorted(loose, fr.index, side="right"))
+            before = [sd for sd in sides if sd[0] < fr.index]
+            after = [sd for sd in sides if sd[0] > fr.index]
+            if m > 0 and (not before or loose[m - 1] > before[0][0]):
+                before = [(loose[m - 1], ref[loose[m - 1]])]
+            if m < len(loose) and (not after or loose[m] < after[0][0]):
+                after = [(loose[m], ref[loose[m]])]
+            sides = before + after
+        moved = [out[pos] @ inv @ keyframe_poses[fi] for fi, inv in sides]
         if len(moved) == 1:
             out[pos] = moved[0]
         else:

@@ -191,6 +191,22 @@ def test_frames_follow_their_submaps_adjusted_keyframes():
     for i in (13, 14, 15):
         assert np.allclose(out[i], moved[i], atol=1e-9), i
 
+    # the global BA also registered the failed window's keyframe 10 (no submap holds it), moved by
+    # a third motion: it takes its pose, and frames 9 and 11 blend it with their nearer
+    # submap-held side (keyframes 8 and 12) through its tracked pose
+    M2 = Sim3(1.0, Rotation.from_euler("z", 4, degrees=True).as_matrix(), np.array([0, 0, 0.03]))
+    adjusted[10] = M2.inverse().transform_cam_from_world(truth[10][None])[0]
+    out = follow_keyframes(frames, truth, subs, G, adjusted)
+    assert np.allclose(out[10], adjusted[10], atol=1e-12)
+    by = [M[0], M2, M[1]]
+    for i, (a_motion, b_motion) in ((9, (0, 1)), (11, (1, 2))):
+        c = se3_inverse(out[i])[:3, 3]
+        a = se3_inverse(by[a_motion].inverse().transform_cam_from_world(truth[i][None])[0])[:3, 3]
+        b = se3_inverse(by[b_motion].inverse().transform_cam_from_world(truth[i][None])[0])[:3, 3]
+        assert np.linalg.norm(a - b) > 0.01 and np.allclose(c, 0.5 * a + 0.5 * b, atol=1e-9), i
+    for i in (13, 14, 15):
+        assert np.allclose(out[i], moved[i], atol=1e-9), i
+
 
 def test_track_frames_without_refinement_interpolates_in_world():
     """With tracking disabled every non-keyframe gets the interpolated pose, keyframes their
