@@ -291,6 +291,12 @@ class GlobalBASettings:
     # adjusted poses and the other frames follow them (tracking.follow_keyframes); the Gaussians
     # stay rigid either way
     rigid_submaps: bool = False
+    # register the keyframes that no submap holds (a failed window's, dropped ones) into the
+    # adjustment by absolute pose, so they are posed by the tracks and the frames near them follow
+    # them (tracking.follow_keyframes); off, those frames follow the adjusted keyframes on either
+    # side. Opt-in: a synthetic failed window's all-frame ATE 0.0225 -> 0.0146 m with it, but on
+    # fr1/rpy (26 of 32 registered, motion-blurred) 0.0204 -> 0.0234 m (README, known limits)
+    register_unheld_keyframes: bool = False
 
     def validate(self) -> None:
         _check(self.neighbours >= 1 and self.max_features >= 100 and self.rounds >= 1,

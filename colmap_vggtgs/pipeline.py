@@ -254,7 +254,8 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         if settings.global_ba.enabled:
             runfolder.update_state(out_dir, stage="global_ba")
             with timer.stage("global_ba"):
-                world_from_submap, adjusted = _global_ba(submaps, world_from_submap, source, settings, align_report)
+                world_from_submap, adjusted = _global_ba(submaps, world_from_submap, source, settings, align_report,
+                                                         feed.keyframes)
         else:
             adjusted = {}
 
@@ -707,16 +708,20 @@ def _align_submaps(submaps: list[SubmapResult], source, settings: Settings, devi
     return align_sequence(submaps, source, settings, device, frontend_factory=factory, prefetch=prefetch)
 
 
-def _global_ba(submaps, world_from_submap, source, settings: Settings, align_report: dict):
+def _global_ba(submaps, world_from_submap, source, settings: Settings, align_report: dict, keyframes=()):
     """world_from_submap re-anchored on a global keyframe bundle adjustment (align.global_ba)
     and the adjusted keyframe poses (empty when it did not run or ``global_ba.rigid_submaps``);
-    its report goes into ``align_report["global_ba"]``."""
+    its report goes into ``align_report["global_ba"]``. With ``global_ba.register_unheld_keyframes``
+    the ``keyframes`` that no submap holds (a failed window's) are registered into it too."""
     from .align.global_ba import refine_submap_transforms
     from .finalize import shared_camera
 
     log.info("global keyframe bundle adjustment (global_ba.enabled; SIFT tracks over the keyframes)")
+    held = {int(fi) for sm in submaps for fi in sm.frame_indices}
+    unheld = [int(k) for k in keyframes if int(k) not in held] if settings.global_ba.register_unheld_keyframes else []
     world, report, adjusted = refine_submap_transforms(submaps, world_from_submap, source, shared_camera(submaps),
-                                                       settings.global_ba)
+                                                       settings.global_ba,
+                                                       extra_frames=unheld)
     align_report["global_ba"] = report
     return world, ({} if settings.global_ba.rigid_submaps else adjusted)
 

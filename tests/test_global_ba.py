@@ -151,6 +151,33 @@ def test_global_ba_refines_a_wrong_focal_length(chain):
     assert ate[True] < ate[False], ate
 
 
+@pytest.mark.slow
+def test_global_ba_registers_the_frames_of_a_failed_window(chain):
+    """The middle submap failed: frames 9-15 are held by no submap. Given as extra frames, they
+    are matched with their neighbours, registered into the adjusted model by absolute pose and
+    adjusted with the keyframes: posed as accurately as them, while the submaps are still
+    re-anchored on their own keyframes alone."""
+    seq, submaps, truth, drifted = chain
+    outer, world_in = [submaps[0], submaps[2]], [drifted[0], drifted[2]]
+    settings = Settings().merged({"global_ba": {"enabled": True}}).global_ba
+    world, report, adjusted = refine_submap_transforms(outer, world_in, _Source(seq.images), seq.camera, settings,
+                                                       threads=2, extra_frames=range(24))
+    assert report["ran"], report
+    assert report["extra_frames"] == 7 and report["extra_registered"] == 7, report
+    assert report["keyframes_adjusted"] == 17 and "+7 of 7 frames outside the submaps" in report["message"]
+    assert sorted(adjusted) == list(range(24))
+    extent = np.ptp(se3_inverse(seq.cam_from_world)[:, :3, 3], axis=0).max()
+    # the keyframes' error, and the registered frames' against the same alignment
+    kf_idx = [i for i in range(24) if not 9 <= i <= 15]
+    c = se3_inverse(np.stack([adjusted[i] for i in range(24)]))[:, :3, 3]
+    g = se3_inverse(seq.cam_from_world)[:, :3, 3]
+    S = align_positions(c[kf_idx], g[kf_idx])
+    err = np.linalg.norm(S.apply(c) - g, axis=1)
+    # measured: at most 2.2 mm over the keyframes and 2.0 mm over the registered frames (extent 0.8)
+    assert err[kf_idx].max() < 0.005 * extent and err[9:16].max() < 0.005 * extent, (err, extent)
+    assert _keyframe_ate(seq, outer, world) < 0.1 * _keyframe_ate(seq, outer, world_in)
+
+
 def test_keyframe_pairs_add_the_revisits():
     """A camera pans 80 degrees and back over 41 keyframes (2 degrees apart, a wall 2 m away):
     with ``covisible`` the pairs gain keyframes of the way back that see what a keyframe of the

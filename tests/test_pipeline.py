@@ -381,8 +381,9 @@ def test_a_gpu_run_tracks_ahead_and_starts_its_export_early(sequence_folder, tmp
 @pytest.mark.slow
 def test_global_ba_end_to_end_with_a_failed_window(tmp_path):
     """The global BA in a run whose second window fails: the submaps' keyframes are adjusted,
-    every frame is posed (the failed window's frames tracked in a neighbouring submap, then
-    following its keyframes), and the trajectory is more accurate than without the stage."""
+    the failed window's keyframes registered into the adjustment, every frame is posed (the
+    failed window's frames tracked in a neighbouring submap, then following the adjusted
+    keyframes), and the trajectory is more accurate than without the stage."""
     from colmap_vggtgs.errors import FrontendError
     from colmap_vggtgs.eval.trajectory import ate
     from colmap_vggtgs.frontend.synthetic import GroundTruthFrontend
@@ -411,13 +412,13 @@ def test_global_ba_end_to_end_with_a_failed_window(tmp_path):
     world_from_cam = se3_inverse(seq.cam_from_world)
     extent = np.ptp(world_from_cam[:, :3, 3], axis=0).max()
     errors = {}
-    for on in (False, True):
-        out = tmp_path / f"out_{on}"
-        reconstruct(images, out, cheap.merged({"global_ba": {"enabled": on}}), progress=False,
-                    frontend=FailSecondWindow())
+    for name, gba in (("off", {"enabled": False}), ("on", {"enabled": True}),
+                      ("register", {"enabled": True, "register_unheld_keyframes": True})):
+        out = tmp_path / f"out_{name}"
+        reconstruct(images, out, cheap.merged({"global_ba": gba}), progress=False, frontend=FailSecondWindow())
         stamps, est = read_tum(out / "trajectory.tum")
         assert len(stamps) == 24
-        errors[on] = ate(est, world_from_cam)[0]
+        errors[name] = ate(est, world_from_cam)[0]
     summary = json.loads((out / "summary.json").read_text())
     report = summary["alignment"]["global_ba"]
     assert report["ran"], report
@@ -425,5 +426,11 @@ def test_global_ba_end_to_end_with_a_failed_window(tmp_path):
     assert failed and failed[0]["submap"] == 1
     held = len([ln for ln in (out / "keyframes.tum").read_text().splitlines() if ln and ln[0] != "#"])
     assert report["keyframes_adjusted"] == held and report["submaps_refit"] == 2, report
-    # measured: 0.0262 -> 0.0225 on an extent of 0.8 (deterministic; 0.0231 with the gap followed one-sided)
-    assert errors[True] < 0.95 * errors[False] and errors[True] < 0.03 * extent, (errors, extent)
+    # global_ba.register_unheld_keyframes: the failed window's keyframes (held by no submap) were
+    # registered into the adjustment
+    assert report["extra_frames"] > 0 and report["extra_registered"] == report["extra_frames"], report
+    # measured on an extent of 0.8 (deterministic): 0.0262 without the stage, 0.0225 with it (the failed
+    # window's frames following the adjusted keyframes at its ends; 0.0231 one end), 0.0146 with its
+    # keyframes registered
+    assert errors["on"] < 0.95 * errors["off"] and errors["on"] < 0.03 * extent, (errors, extent)
+    assert errors["register"] < 0.75 * errors["on"] and errors["register"] < 0.02 * extent, (errors, extent)

@@ -2,21 +2,24 @@
 transforms ``world_from_submap`` after the pose graph.
 
 The pose graph sees each pair of consecutive submaps through one shared keyframe (plus the
-verified loops), so every link carries that frame's error and the chain drifts like a random
-walk. Feature tracks see every keyframe that observes a scene point, across submaps. This
-stage extracts SIFT features on the keyframes (pycolmap, at the input resolution), matches
-each keyframe with its next ``neighbours`` keyframes and with up to ``covisible_pairs`` later
-ones whose views overlap its own under the pose graph's poses (:func:`keyframe_pairs`: the
-revisits that tie far parts of the chain; fr1/rpy's all-frame ATE 2.31 -> 2.00 cm with 20 of
-them), triangulates the matches with the
-pose-graph poses and the run's calibration, and bundle-adjusts the keyframe poses and points
-(with ``refine_calibration`` the shared focal length and OPENCV distortion k1, k2, p1, p2 too,
-the principal point held; a robust loss; COLMAP's filtering and re-triangulation between
-rounds). The Gaussian BA's calibration is a consensus of per-submap estimates; refined over
-every keyframe at once it lets the tracks bend the chain less (full fr1/rpy: keyframe ATE
-3.16 -> 2.53 cm, against 3.07 cm with the calibration held). The refined camera is reported,
-not exported (the submaps keep their own): on fr1/rpy it lies further from the factory camera
-than the run's (focal 538/544 px against 528/520 px; factory 517/517 px).
+verified loops), so every link carries that frame's error and the chain drifts like a random walk.
+Feature tracks see every keyframe that observes a scene point, across submaps. This stage extracts
+SIFT features on the keyframes (pycolmap, at the input resolution), matches each keyframe with its
+next ``neighbours`` keyframes and with up to ``covisible_pairs`` later ones whose views overlap
+its own under the pose graph's poses (:func:`keyframe_pairs`: the revisits that tie far parts of
+the chain; fr1/rpy's all-frame ATE 2.31 -> 2.00 cm with 20 of them), triangulates the matches with
+the pose-graph poses and the run's calibration, and bundle-adjusts the keyframe poses and points
+(with ``refine_calibration`` the shared focal length and OPENCV distortion k1, k2, p1, p2 too, the
+principal point held; a robust loss; COLMAP's filtering and re-triangulation between rounds). With
+``register_unheld_keyframes`` (opt-in: worse on fr1/rpy, README) the keyframes that no submap
+holds (a failed window's) are matched with their neighbours in the sequence, registered into the
+adjusted model by absolute pose after each round's first adjustment and then adjusted with the
+others, so they are posed by the tracks instead of following the window's ends. The Gaussian BA's
+calibration is a consensus of per-submap estimates; refined over every keyframe at once it lets
+the tracks bend the chain less (full fr1/rpy: keyframe ATE 3.16 -> 2.53 cm, against 3.07 cm with
+the calibration held). The refined camera is reported, not exported (the submaps keep their own):
+on fr1/rpy it lies further from the factory camera than the run's (focal 538/544 px against
+528/520 px; factory 517/517 px).
 
 Each submap's Gaussians, local poses and calibration are unchanged; its new G_i is the
 similarity that best maps its local keyframe poses onto the adjusted ones (rotation from the
@@ -82,13 +85,19 @@ def fit_similarity(local_cam_from_world: np.ndarray, target_cam_from_world: np.n
 
 
 def refine_submap_transforms(submaps: Sequence[SubmapResult], world_from_submap: Sequence[Sim3], source,
-                             camera: Camera, settings: GlobalBASettings, *, threads: Optional[int] = None
+                             camera: Camera, settings: GlobalBASettings, *, threads: Optional[int] = None,
+                             extra_frames: Sequence[int] = ()
                              ) -> tuple[list[Sim3], dict[str, Any], dict[int, np.ndarray]]:
     """New ``world_from_submap`` from a global bundle adjustment of the keyframes.
 
     ``source``: has ``load_original(frame_index) -> uint8 RGB [H, W, 3]`` and
     ``original_size`` (W, H); ``camera``: the run's shared camera (any resolution of the
     input's aspect ratio, OpenCV convention); it is scaled to the input resolution.
+    ``extra_frames``: frames that no submap holds (the keyframes of a failed window); they are
+    matched with their neighbours in the sequence and registered into the adjusted model by
+    absolute pose (COLMAP's mapper thresholds) after each round's first adjustment, then adjusted
+    with the keyframes. Those registered are in the returned poses too; the fits of the
+    transforms use the submaps' keyframes alone.
     Returns the transforms (the input ones when the stage is off or fails), a report dict and
     the adjusted keyframe poses, {frame index: world cam_from_world} (empty when the stage did
     not run; in the pose graph's world frame, as the transforms are).
@@ -113,9 +122,12 @@ def refine_submap_transforms(submaps: Sequence[SubmapResult], world_from_submap:
     try:
         pairs = keyframe_pairs(kf, settings.neighbours, settings.covisible_pairs, settings.covisible_overlap,
                                camera, _keyframe_depths(submaps, world))
+        extra = sorted({int(fi) for fi in extra_frames} - set(kf))
+        pairs = sorted(set(pairs) | set(_sequence_pairs(sorted(set(kf) | set(extra)), extra, settings.neighbours)))
         with tempfile.TemporaryDirectory(prefix="colmap_vggtgs_gba_") as tmp:
-            adjusted, stats = _adjust(kf, pairs, source, camera, settings, Path(tmp), threads)
+            adjusted, stats = _adjust(kf, pairs, source, camera, settings, Path(tmp), threads, extra)
     except Exception as e:  # noqa: BLE001 - best effort: the pose graph's result stands
+        log.debug("global BA failed", exc_info=True)
         return keep(f"failed ({type(e).__name__}: {e}); keeping the pose graph's transforms")
     report.update(stats)
     report["seconds"] = round(time.perf_counter() - t0, 2)
@@ -145,11 +157,15 @@ def refine_submap_transforms(submaps: Sequence[SubmapResult], world_from_submap:
         new.append(fit)
         moved.append(_difference(G, fit, sm))
     rank = {fi: k for k, fi in enumerate(sorted(kf))}
-    report["covisible_pairs"] = sum(1 for a, b in pairs if rank[b] - rank[a] > settings.neighbours)
+    report["covisible_pairs"] = sum(1 for a, b in pairs
+                                    if a in rank and b in rank and rank[b] - rank[a] > settings.neighbours)
     report["ran"] = True
     report["submaps_refit"] = sum(m is not None for m in moved)
     report["per_submap"] = [{"submap": int(sm.index), **(m or {"refit": False})} for sm, m in zip(submaps, moved)]
-    report["message"] = (f"{len(common)} keyframes, {len(pairs)} pairs ({report['covisible_pairs']} covisible), "
+    extra_note = (f" (+{stats['extra_registered']} of {stats['extra_frames']} frames outside the submaps)"
+                  if stats.get("extra_frames") else "")
+    report["message"] = (f"{len(common)} keyframes{extra_note}, {len(pairs)} pairs "
+                         f"({report['covisible_pairs']} covisible), "
                          f"{stats['points']} points (mean track {stats['mean_track_length']:.1f}), "
                          f"reprojection error {stats['initial_reprojection_error']:.2f} -> "
                          f"{stats['reprojection_error']:.2f} px; {report['submaps_refit']} of {len(submaps)} "
@@ -200,6 +216,18 @@ def keyframe_pairs(kf: dict[int, np.ndarray], neighbours: int, covisible: int, m
     return sorted(pairs)
 
 
+def _sequence_pairs(order: Sequence[int], extra: Sequence[int], neighbours: int) -> list[tuple[int, int]]:
+    """Each frame in ``extra`` with the ``neighbours`` frames before and after it in ``order``
+    (sorted frame indices, ``extra`` among them), as (earlier, later) pairs."""
+    rank = {fi: k for k, fi in enumerate(order)}
+    pairs = set()
+    for fi in extra:
+        r = rank[fi]
+        pairs.update((order[a], fi) for a in range(max(0, r - neighbours), r))
+        pairs.update((fi, order[b]) for b in range(r + 1, min(len(order), r + 1 + neighbours)))
+    return sorted(pairs)
+
+
 def _keyframe_depths(submaps: Sequence[SubmapResult], world_from_submap: Sequence[Sim3],
                      samples: int = 16) -> dict[int, np.ndarray]:
     """Each keyframe's view as points in its camera frame (world units): its rendered depth
@@ -235,15 +263,16 @@ def _difference(old: Sim3, new: Sim3, sm: SubmapResult) -> dict[str, Any]:
 
 
 def _adjust(kf: dict[int, np.ndarray], frame_pairs: Sequence[tuple[int, int]], source, camera: Camera,
-            settings: GlobalBASettings, work: Path, threads: Optional[int]
+            settings: GlobalBASettings, work: Path, threads: Optional[int], extra: Sequence[int] = ()
             ) -> tuple[dict[int, np.ndarray], dict[str, Any]]:
     """Features, matches, triangulation and bundle adjustment in ``work``; the adjusted
-    ``cam_from_world`` by frame index (registered keyframes only) and statistics."""
+    ``cam_from_world`` by frame index (registered keyframes and ``extra`` frames only) and
+    statistics. ``extra``: frames without a pose, registered by absolute pose on the way."""
     import cv2
     import pycolmap
 
     nthreads = int(threads or max(1, os.cpu_count() or 1))
-    order = sorted(kf)
+    order = sorted(set(kf) | set(extra))
     names = {fi: f"{fi:06d}.png" for fi in order}
     image_dir = work / "images"
     image_dir.mkdir()
@@ -299,8 +328,12 @@ def _adjust(kf: dict[int, np.ndarray], frame_pairs: Sequence[tuple[int, int]], s
             rec.add_camera_with_trivial_rig(pycolmap.Camera(model=model, width=W, height=H, params=list(params),
                                                             camera_id=c.camera_id))
         by_name = {n: fi for fi, n in names.items()}
+        pending = {}  # extra frames not registered yet: frame index -> database image
         for im in images:
             fi = by_name[im.name]
+            if fi not in kf:
+                pending[fi] = im
+                continue
             rec.add_image_with_trivial_frame(pycolmap.Image(name=im.name, camera_id=im.camera_id, image_id=im.image_id),
                                              pycolmap.Rigid3d(np.ascontiguousarray(kf[fi][:3, :4])))
         tri_dir = work / "triangulated"
@@ -330,8 +363,12 @@ def _adjust(kf: dict[int, np.ndarray], frame_pairs: Sequence[tuple[int, int]], s
             pycolmap.ObservationManager(rec).filter_all_points3D(settings.filter_max_reprojection_error,
                                                                  settings.filter_min_tri_angle)
 
+        stats["extra_frames"] = len(pending)
         for r in range(settings.rounds):
             adjust_and_filter()
+            if pending:
+                for fi in _register_by_absolute_pose(pycolmap, rec, db_path, pending):
+                    del pending[fi]
             # re-triangulate with the adjusted poses: tracks that the first poses broke join up
             rec = pycolmap.triangulate_points(rec, db_path, image_dir, tri_dir, clear_points=True,
                                               options=_triangulation_options(pycolmap, settings, False, nthreads))
@@ -341,20 +378,68 @@ def _adjust(kf: dict[int, np.ndarray], frame_pairs: Sequence[tuple[int, int]], s
         seconds["adjustment"] = time.perf_counter() - tic - sum(seconds.values())
     stats["phase_seconds"] = {k: round(v, 2) for k, v in seconds.items()}
     out: dict[int, np.ndarray] = {}
+    stats["extra_observations"] = {}
     for im in rec.images.values():
         if not im.has_pose:
             continue
+        if by_name[im.name] not in kf:
+            stats["extra_observations"][by_name[im.name]] = int(im.num_points3D)
         T = np.eye(4)
         T[:3, :4] = im.cam_from_world().matrix()
         out[by_name[im.name]] = T
     stats["points"] = int(rec.num_points3D())
     stats["mean_track_length"] = float(rec.compute_mean_track_length()) if rec.num_points3D() else 0.0
     stats["reprojection_error"] = float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else float("inf")
-    stats["keyframes_adjusted"] = len(out)
+    stats["keyframes_adjusted"] = len(set(out) & set(kf))
+    stats["extra_registered"] = len(set(out) - set(kf))
     cam = next(iter(rec.cameras.values()))
     stats["camera"] = {"model": cam.model.name, "width": int(cam.width), "height": int(cam.height),
                        "params": [float(v) for v in cam.params]}
     return out, stats
+
+
+def _register_by_absolute_pose(pycolmap, rec, db_path: Path, pending: dict, min_inliers: int = 30,
+                               min_inlier_ratio: float = 0.25) -> list[int]:
+    """Register ``pending`` images ({frame index: database image}) into ``rec``: each one's
+    verified matches to the registered images give 2D-3D correspondences through those images'
+    triangulated points, and LO-RANSAC absolute pose with refinement poses it (the model's
+    camera held). Accepted with at least ``min_inliers`` inliers, that share of the
+    correspondences (COLMAP's mapper defaults). Returns the frame indices registered."""
+    camera = next(iter(rec.cameras.values()))
+    estimation = pycolmap.AbsolutePoseEstimationOptions()
+    estimation.ransac.random_seed = 0
+    registered = []
+    # the images triangulated so far (one registered here has no observations until the next pass)
+    posed = [im for im in rec.images.values() if im.has_pose and im.num_points3D > 0]
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        for fi, im in sorted(pending.items()):
+            xy = db.read_keypoints(im.image_id)[:, :2].astype(np.float64)
+            seen: dict[int, int] = {}  # keypoint -> point3D id (the first match that gives one)
+            for other in posed:
+                matches = db.read_two_view_geometry(im.image_id, other.image_id).inlier_matches
+                for a, b in np.asarray(matches, np.int64).reshape(-1, 2):
+                    p2d = other.points2D[int(b)]
+                    if int(a) not in seen and p2d.has_point3D():
+                        seen[int(a)] = int(p2d.point3D_id)
+            if len(seen) < min_inliers:
+                continue
+            kp = np.fromiter(seen, np.int64)
+            xyz = np.stack([rec.points3D[seen[int(k)]].xyz for k in kp])
+            result = pycolmap.estimate_and_refine_absolute_pose(xy[kp], xyz, camera, estimation)
+            if result is None:
+                continue
+            inliers = int(result["num_inliers"])
+            if inliers < min_inliers or inliers < min_inlier_ratio * len(kp):
+                continue
+            rec.add_image_with_trivial_frame(pycolmap.Image(name=im.name, camera_id=camera.camera_id,
+                                                            image_id=im.image_id), result["cam_from_world"])
+            registered.append(fi)
+    finally:
+        db.close()
+    log.debug("global BA: %d of %d frames outside the submaps registered by absolute pose", len(registered),
+              len(pending))
+    return registered
 
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
