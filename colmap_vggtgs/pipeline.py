@@ -717,8 +717,10 @@ def _global_ba(submaps, world_from_submap, source, settings: Settings, align_rep
     from .finalize import shared_camera
 
     log.info("global keyframe bundle adjustment (global_ba.enabled; SIFT tracks over the keyframes)")
-    held = {int(fi) for sm in submaps for fi in sm.frame_indices}
-    unheld = [int(k) for k in keyframes if int(k) not in held] if settings.global_ba.register_unheld_keyframes else []
+    unheld = []
+    if settings.global_ba.register_unheld_keyframes:
+        held = {int(fi) for sm in submaps for fi in sm.frame_indices}
+        unheld = [int(k) for k in keyframes if int(k) not in held]
     world, report, adjusted = refine_submap_transforms(submaps, world_from_submap, source, shared_camera(submaps),
                                                        settings.global_ba,
                                                        extra_frames=unheld)

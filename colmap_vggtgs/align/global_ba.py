@@ -364,10 +364,15 @@ def _adjust(kf: dict[int, np.ndarray], frame_pairs: Sequence[tuple[int, int]], s
                                                                  settings.filter_min_tri_angle)
 
         stats["extra_frames"] = len(pending)
+        partners = {fi: set() for fi in pending}  # the images each one was matched with
+        for a, b in frame_pairs:
+            for x, y in ((a, b), (b, a)):
+                if x in partners:
+                    partners[x].add(names[y])
         for r in range(settings.rounds):
             adjust_and_filter()
             if pending:
-                for fi in _register_by_absolute_pose(pycolmap, rec, db_path, pending):
+                for fi in _register_by_absolute_pose(pycolmap, rec, db_path, pending, partners):
                     del pending[fi]
             # re-triangulate with the adjusted poses: tracks that the first poses broke join up
             rec = pycolmap.triangulate_points(rec, db_path, image_dir, tri_dir, clear_points=True,
@@ -398,10 +403,11 @@ def _adjust(kf: dict[int, np.ndarray], frame_pairs: Sequence[tuple[int, int]], s
     return out, stats
 
 
-def _register_by_absolute_pose(pycolmap, rec, db_path: Path, pending: dict, min_inliers: int = 30,
-                               min_inlier_ratio: float = 0.25) -> list[int]:
+def _register_by_absolute_pose(pycolmap, rec, db_path: Path, pending: dict, partners: dict[int, set[str]],
+                               min_inliers: int = 30, min_inlier_ratio: float = 0.25) -> list[int]:
     """Register ``pending`` images ({frame index: database image}) into ``rec``: each one's
-    verified matches to the registered images give 2D-3D correspondences through those images'
+    verified matches to the registered images it was matched with (``partners``: {frame index:
+    image names}) give 2D-3D correspondences through those images'
     triangulated points, and LO-RANSAC absolute pose with refinement poses it (the model's
     camera held). Accepted with at least ``min_inliers`` inliers, that share of the
     correspondences (COLMAP's mapper defaults). Returns the frame indices registered."""
@@ -416,7 +422,7 @@ def _register_by_absolute_pose(pycolmap, rec, db_path: Path, pending: dict, min_
         for fi, im in sorted(pending.items()):
             xy = db.read_keypoints(im.image_id)[:, :2].astype(np.float64)
             seen: dict[int, int] = {}  # keypoint -> point3D id (the first match that gives one)
-            for other in posed:
+            for other in (o for o in posed if o.name in partners[fi]):
                 matches = db.read_two_view_geometry(im.image_id, other.image_id).inlier_matches
                 for a, b in np.asarray(matches, np.int64).reshape(-1, 2):
                     p2d = other.points2D[int(b)]
