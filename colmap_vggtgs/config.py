@@ -440,10 +440,14 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},  # the paper's hyper-parameters (the dataclass defaults): 640 px, 550 BA iterations
 }
 # ``accurate``: the default preset plus the global keyframe BA (not in the paper), Ceres on every
-# core: fr1/rpy on the 2-core CPU in 25.6 min (the BA 5.4 of them), ATE 0.0205 m against the
-# default's 0.0345 m (README, known limits)
+# core, and the non-keyframes interpolated between the adjusted keyframes instead of tracked
+# against the rigid submaps, which the adjusted keyframes have left: on fr1/rpy's keyframes
+# of four runs (CPU and H100) interpolation gave ATE 0.0191-0.0197 m where tracking gave
+# 0.0200-0.0206 m, and the 2-core CPU skips 9.6 min of tracking (without the global BA, tracking
+# helps: 0.0345 against 0.0351 m on an H100; README, known limits)
 PRESETS["accurate"] = {**PRESETS["default"],
-                       "global_ba": {"enabled": True, "deterministic": False}}
+                       "global_ba": {"enabled": True, "deterministic": False},
+                       "tracking": {**PRESETS["default"]["tracking"], "enabled": False}}
 
 
 def parse_set_items(items, default_section: Optional[str] = None) -> dict[str, dict[str, Any]]:

@@ -16,6 +16,9 @@ exp(a) I + b (per-frame affine exposure, initialised from the previous keyframe)
 the submap covers (alpha > ``min_alpha``) that are not near-black border. Frames of one
 submap are optimised ``batch_size`` at a time in one render call. A frame whose loss ends
 above its initial loss keeps the interpolated pose. Keyframes keep their BA poses.
+With ``TrackingSettings.enabled`` off (``--preset accurate``: the global BA has moved the
+keyframes away from the rigid submaps, and on fr1/rpy interpolating between them was the more
+accurate) every non-keyframe keeps its interpolated pose.
 """
 
 from __future__ import annotations
@@ -346,6 +349,8 @@ def track_frames(frames: Sequence[Frame], load_image: Callable[[Frame], np.ndarr
         ahead = f" ({reused} of them ahead, while the submaps were mapped)" if reused else ""
         log.info("tracked %d non-keyframes in %.1f s%s: photometric L1 %.4f -> %.4f (median)", n_total,
                  time.time() - t0, ahead, float(np.median(l0)), float(np.median(l1)))
+    elif not settings.enabled and n_total:
+        log.info("%d non-keyframes interpolated between their keyframes (tracking.enabled is off)", n_total)
     return out
 
 

@@ -31,6 +31,8 @@ def test_presets_and_yaml_round_trip(tmp_path):
     # accurate: the default preset with the global BA on
     accurate = Settings.from_preset("accurate")
     assert accurate.global_ba.enabled and not default.global_ba.enabled and not accurate.global_ba.deterministic
+    # ... whose non-keyframes are interpolated between the adjusted keyframes, not tracked
+    assert not accurate.tracking.enabled and default.tracking.enabled
     assert accurate.to_dict()["ba"] == default.to_dict()["ba"] and accurate.input.max_size == default.input.max_size
     p.write_text(accurate.to_yaml())
     assert Settings.from_yaml(p).to_dict() == accurate.to_dict()
