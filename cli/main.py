@@ -21,7 +21,8 @@ def _add_settings_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("settings")
     g.add_argument("--preset", choices=["default", "accurate", "paper"], default=None,
                    help="named settings preset (default: default; accurate: default plus a global bundle "
-                        "adjustment of the keyframes, minutes slower on a long sequence; paper: the paper's "
+                        "adjustment of the keyframes, with the other frames interpolated between them, "
+                        "minutes slower on a long sequence; paper: the paper's "
                         "hyper-parameters, 640 px working size, slower)")
     g.add_argument("--config", type=Path, help="YAML file of setting overrides, e.g. 'ba: {iterations: 300}'")
     g.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None,
