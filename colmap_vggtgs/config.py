@@ -278,7 +278,9 @@ class GlobalBASettings:
     filter_max_reprojection_error: float = 4.0  # drop observations beyond this after each adjustment (px)
     filter_min_tri_angle: float = 1.5  # ... and points seen under a smaller triangulation angle (deg)
     initial_tolerance: float = 3.0  # first triangulation: COLMAP's track thresholds times this
-    deterministic: bool = True  # seeded RANSAC, single-threaded adjustment: the same result every run
+    # seeded RANSAC, single-threaded adjustment: far less run-to-run spread than threaded Ceres, but
+    # not bitwise repeatable on every run (fr1/rpy, same submaps: 17445 points twice, then 17756; README)
+    deterministic: bool = True
     min_keyframes: int = 8  # run only with at least this many keyframes
     min_registered: float = 0.5  # keep the result only if this share of keyframes was adjusted
     max_reprojection_error: float = 2.0  # ... and the final mean reprojection error is at most this (px)
