@@ -185,3 +185,17 @@ def select_keyframes_from_images(images: np.ndarray, settings: KeyframeSettings,
     """:func:`select_keyframes` on an in-memory stack ``images`` [N, H, W, 3]."""
     frames = [Frame(index=i, name=f"{i:06d}", path=None, timestamp=float(i)) for i in range(len(images))]
     return select_keyframes(frames, lambda f: images[f.index], settings, progress)
+
+
+def frame_motion(image_a: np.ndarray, image_b: np.ndarray, settings: KeyframeSettings) -> tuple[int, float]:
+    """LK tracks from ``image_a`` to ``image_b`` as the keyframe rule counts them: the number of
+    valid tracks and their mean l1 displacement in px at ``settings.reference_width``."""
+    tracker = _Tracker(settings)
+    gray_a, back = to_tracking_gray(image_a, settings.track_width)
+    gray_b, _ = to_tracking_gray(image_b, settings.track_width)
+    if gray_a.shape != gray_b.shape:
+        return 0, 0.0
+    if tracker.set_keyframe(gray_a) < settings.min_tracks:
+        return 0, 0.0
+    n, disp = tracker.track(gray_b)
+    return n, disp * back * settings.reference_width / (gray_a.shape[1] * back)
