@@ -191,7 +191,7 @@ def _cmd_evaluate(args) -> int:
 
 
 def _cmd_compare(args) -> int:
-    from colmap_vggtgs.exporters.compare import compare_with_colmap
+    from colmap_vggtgs.eval.compare import compare_with_colmap
 
     compare_with_colmap(args.out, images_dir=args.images, gt=args.gt, gt_calib=args.gt_calib,
                         gt_timestamps=args.gt_timestamps)

@@ -142,7 +142,7 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
     timer = _Timer()
     t_start = time.perf_counter()
     executor = None  # local BA worker processes (ba.processes), shut down when the run ends
-    started = None  # finalize.ExportStart of a GPU run: the export's first part, begun after the BA
+    started = None  # export.ExportStart of a GPU run: the export's first part, begun after the BA
     tracker = None  # tracking.InteriorTracker of a GPU run: tracking during the submap stage
     feed = None  # submaps.WindowFeed: the windows, possibly while keyframes are still selected
     state = runfolder.prepare(out_dir, input_path, overwrite=overwrite, resume=resume)
@@ -205,7 +205,7 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         if warm is not None and executor is None:
             warm.join(timer)  # what is left of it after frames and keyframes
         # 3. priors + submap BA (retrieval features and sequential GNA start alongside) ----------
-        from .globalmap import AlignmentPrefetch
+        from .align.sequence import AlignmentPrefetch
 
         prefetch = AlignmentPrefetch(settings)
         # On a GPU this process only waits for its BA workers: each finished submap's interior
@@ -235,7 +235,7 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
             # warped on COLMAP's threads) starts now, on the CPU cores that the alignment and the
             # tracking leave idle. Not on the CPU: there the tracking uses every core.
             if device.type == "cuda":
-                from .finalize import start_export
+                from .export import start_export
 
                 with timer.stage("export_start"):
                     started = start_export(out_dir, frames, submaps, settings, tuple(source.original_size),
@@ -692,7 +692,7 @@ def _align_submaps(submaps: list[SubmapResult], source, settings: Settings, devi
     ``frontend``: the prior provider the caller passed to :func:`reconstruct`, if any; a VGGT
     loop bridge reuses it (it may hold weights ``settings.frontend`` cannot resolve).
     """
-    from .globalmap import align_sequence
+    from .align.sequence import align_sequence
 
     cache: dict = {} if frontend is None else {"f": frontend}
 
@@ -714,7 +714,7 @@ def _global_ba(submaps, world_from_submap, source, settings: Settings, align_rep
     its report goes into ``align_report["global_ba"]``. With ``global_ba.register_unheld_keyframes``
     the ``keyframes`` that no submap holds (a failed window's) are registered into it too."""
     from .align.global_ba import refine_submap_transforms
-    from .finalize import shared_camera
+    from .export import shared_camera
 
     log.info("global keyframe bundle adjustment (global_ba.enabled; SIFT tracks over the keyframes)")
     unheld = []
@@ -753,7 +753,7 @@ def _all_frame_poses(frames, source, submaps, world_from_submap, settings: Setti
 def _export(out_dir, input_path, frames, source, submaps, world_from_submap, cam_from_world, kf_indices,
             kf_cam_from_world, settings: Settings, events, align_report, timer: _Timer, elapsed: float, device,
             frontend_name: str, started=None):
-    from .finalize import export_run
+    from .export import export_run
 
     return export_run(out_dir=out_dir, input_path=input_path, frames=frames, load_image=source.load_original,
                       submaps=submaps, world_from_submap=world_from_submap, cam_from_world=cam_from_world,

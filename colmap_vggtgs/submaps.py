@@ -12,7 +12,7 @@ Rule (S = ``settings.size``, O = ``settings.overlap``, default 1, T = ``settings
   one-frame window: the caller decides whether that can be mapped).
 
 The alignment ties consecutive submaps through all their shared keyframes
-(:func:`align.init.camera_tied_init`)."""
+(:func:`align.camera_tied.camera_tied_init`)."""
 
 from __future__ import annotations
 

@@ -74,7 +74,7 @@ def _room(N: int, C: int, width: int, height: int, seed: int = 0, scale_factor: 
     import numpy as np
     import torch
 
-    from colmap_vggtgs.mapping.init import SH_C0, init_gaussians_from_prior
+    from colmap_vggtgs.mapping.gaussian_init import SH_C0, init_gaussians_from_prior
     from colmap_vggtgs.render.projection import quat_scale_to_covar6
     from colmap_vggtgs.synthetic import make_sequence
     from colmap_vggtgs.types import WindowPrior

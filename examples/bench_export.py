@@ -1,4 +1,4 @@
-"""Time the export stage (``finalize.export_run``) on a finished run folder, per writer.
+"""Time the export stage (``export.export_run``) on a finished run folder, per writer.
 
 Rebuilds what the pipeline hands to ``export_run`` from the run folder RUN:
 
@@ -195,7 +195,7 @@ def main(argv=None) -> int:
     import torch
 
     from colmap_vggtgs import distributed
-    from colmap_vggtgs.finalize import export_run
+    from colmap_vggtgs.export import export_run
 
     t0 = time.perf_counter()
     inputs = load_inputs(args.run)

@@ -1,7 +1,7 @@
 """Exporters to COLMAP, 3DGS PLY, trajectories and reports (installed as ``colmap_vggtgs.exporters``).
 
 One writer per output of the run folder; each writes under a temporary name and renames at
-the end (:mod:`.atomic`), so an interrupted run never leaves a half-written model.
+the end (:mod:`colmap_vggtgs.io.atomic`), so an interrupted run never leaves a half-written model.
 
 ============================  ===============================================  ======================
 output                        writer                                           module
@@ -13,17 +13,17 @@ output                        writer                                           m
 ``OUT/{trajectory,keyframes}.tum``  :func:`write_trajectories`                 :mod:`.trajectory`
 ``OUT/calibration.json``      :func:`write_calibration`                        :mod:`.calibration`
 ``OUT/report.html``           :func:`write_report` (+ :func:`format_summary_table`)  :mod:`.report`
-``OUT/compare.json``          :func:`compare_with_colmap`                      :mod:`.compare`
 ============================  ===============================================  ======================
 
 Order matters in one place: :func:`write_undistorted` reads ``OUT/sparse/0`` and ``OUT/images``.
-Heavy dependencies (pycolmap, plyfile, matplotlib, cv2) load inside the functions.
+``colmap-vggtgs compare`` (evaluation, not a writer of the run) lives in
+:mod:`colmap_vggtgs.eval.compare`. Heavy dependencies (pycolmap, plyfile, matplotlib, cv2)
+load inside the functions.
 """
 
-from .atomic import atomic_write_bytes, atomic_write_json, atomic_write_text, staging
+from colmap_vggtgs.io.atomic import atomic_write_bytes, atomic_write_json, atomic_write_text, staging
 from .calibration import calibration_dict, read_exported_camera, write_calibration
 from .colmap_model import ColmapModelInfo, read_colmap_model, write_colmap_model
-from .compare import compare_with_colmap, format_comparison
 from .images import link_images
 from .ply import read_gaussians_ply, write_gaussians_ply
 from .report import format_summary_table, make_summary, write_report
@@ -34,7 +34,6 @@ __all__ = [
     "atomic_write_bytes", "atomic_write_json", "atomic_write_text", "staging",
     "calibration_dict", "read_exported_camera", "write_calibration",
     "ColmapModelInfo", "read_colmap_model", "write_colmap_model",
-    "compare_with_colmap", "format_comparison",
     "link_images",
     "read_gaussians_ply", "write_gaussians_ply",
     "format_summary_table", "make_summary", "write_report",

@@ -24,7 +24,7 @@ from typing import Any, Optional, Sequence
 
 from colmap_vggtgs.camera import Camera
 
-from .atomic import atomic_write_json
+from colmap_vggtgs.io.atomic import atomic_write_json
 from .colmap_model import export_cameras
 
 

@@ -45,7 +45,7 @@ from colmap_vggtgs.config import ExportSettings
 from colmap_vggtgs.errors import ExportError
 from colmap_vggtgs.types import Frame, Gaussians
 
-from .atomic import staging
+from colmap_vggtgs.io.atomic import staging
 
 log = logging.getLogger(__name__)
 

@@ -20,7 +20,7 @@ import numpy as np
 from colmap_vggtgs.errors import ExportError
 from colmap_vggtgs.types import Frame
 
-from .atomic import staging
+from colmap_vggtgs.io.atomic import staging
 
 log = logging.getLogger(__name__)
 

@@ -24,7 +24,7 @@ import torch
 from colmap_vggtgs.errors import ExportError
 from colmap_vggtgs.types import Gaussians
 
-from .atomic import staging
+from colmap_vggtgs.io.atomic import staging
 
 
 def _np(t: torch.Tensor) -> np.ndarray:

@@ -59,7 +59,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from .atomic import atomic_write_text
+from colmap_vggtgs.io.atomic import atomic_write_text
 
 log = logging.getLogger(__name__)
 

@@ -18,7 +18,7 @@ from colmap_vggtgs.errors import ExportError
 from colmap_vggtgs.io.tum import write_tum
 from colmap_vggtgs.types import Frame
 
-from .atomic import staging
+from colmap_vggtgs.io.atomic import staging
 
 
 def world_from_cam(cam_from_world: np.ndarray) -> np.ndarray:

@@ -33,7 +33,7 @@ from typing import Optional
 
 from colmap_vggtgs.errors import ExportError
 
-from .atomic import staging
+from colmap_vggtgs.io.atomic import staging
 
 log = logging.getLogger(__name__)
 

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from colmap_vggtgs.align.gna import align_consecutive, gna_refine
-from colmap_vggtgs.align.init import camera_tied_from_views, camera_tied_init, find_shared_frames, shared_frames
+from colmap_vggtgs.align.camera_tied import camera_tied_from_views, camera_tied_init, find_shared_frames, shared_frames
 from colmap_vggtgs.align.loops import colmap_bridge, verify_loop, vggt_bridge
 from colmap_vggtgs.align.retrieval import LoopCandidate, VLADDescriptor, descriptor_distances, find_loop_candidates
 from colmap_vggtgs.camera import backproject_depth
@@ -330,7 +330,7 @@ def test_gap_between_submaps_is_linked_by_pose_continuity():
     from types import SimpleNamespace
 
     from colmap_vggtgs.geometry import Sim3, so3_exp
-    from colmap_vggtgs.globalmap import bridge_gap
+    from colmap_vggtgs.align.sequence import bridge_gap
 
     rng = np.random.default_rng(4)
     T_r = np.eye(4)
@@ -364,9 +364,9 @@ def test_alignment_prefetch_gives_the_same_alignment(loop_seq, monkeypatch):
     """Features and sequential links computed ahead on the background thread (windows resolved
     out of order, one failed) give exactly the alignment computed on the spot; each link starts
     as soon as both its submaps are known, and none is computed twice."""
-    import colmap_vggtgs.align.gna as gna_mod
+    import colmap_vggtgs.align.sequence as gna_mod  # where align_sequence and the prefetch look it up
     from colmap_vggtgs.config import Settings
-    from colmap_vggtgs.globalmap import AlignmentPrefetch, align_sequence
+    from colmap_vggtgs.align.sequence import AlignmentPrefetch, align_sequence
 
     windows = [list(range(k, min(k + 8, 40))) for k in range(0, 39, 7)]
     scales = [1.0, 1.2, 0.9, 1.1, 0.8, 1.3]
@@ -424,10 +424,10 @@ def test_gap_link_takes_a_feature_bridge_with_fewer_inliers_than_a_loop(monkeypa
     submaps are neighbours in time, and pose continuity can be far off (27 deg on fr1/rpy)."""
     from types import SimpleNamespace
 
-    import colmap_vggtgs.align.loops as loops_mod
+    import colmap_vggtgs.align.sequence as loops_mod  # where bridge_gap looks it up
     from colmap_vggtgs.align.loops import BridgeResult
     from colmap_vggtgs.config import LoopSettings
-    from colmap_vggtgs.globalmap import bridge_gap
+    from colmap_vggtgs.align.sequence import bridge_gap
 
     found = Sim3(1.3, np.eye(3), np.array([0.1, 0.0, 0.0]))
 

@@ -11,9 +11,9 @@ import torch
 
 from colmap_vggtgs.camera import Camera
 from colmap_vggtgs.errors import EvaluationError
-from colmap_vggtgs.exporters.compare import (
+from colmap_vggtgs.eval.compare import (
     calibration_errors, compare_with_colmap, load_gt_calibration, pose_agreement)
-from colmap_vggtgs.exporters.groundtruth import gaussians_from_depth, write_reference_run
+from colmap_vggtgs.synthetic.reference_run import gaussians_from_depth, write_reference_run
 from colmap_vggtgs.geometry import Sim3, so3_exp
 from colmap_vggtgs.synthetic import make_sequence
 
@@ -133,7 +133,7 @@ def test_compare_on_strecha_fountain_reference(shared_data, tmp_path):
 
 
 def test_gt_pose_association_by_stamp_and_index(tmp_path):
-    from colmap_vggtgs.exporters.compare import load_gt_poses
+    from colmap_vggtgs.eval.compare import load_gt_poses
     from colmap_vggtgs.io.tum import write_tum
 
     T = np.tile(np.eye(4), (3, 1, 1))

@@ -23,7 +23,7 @@ from colmap_vggtgs.exporters.colmap_model import (
     _undistorted_bounds, colmap_frames_model, project_frame, select_points, write_colmap_model)
 from colmap_vggtgs.exporters.images import link_images
 from colmap_vggtgs.exporters.undistort import UndistortedWriter, write_undistorted
-from colmap_vggtgs.exporters.groundtruth import gaussians_from_depth
+from colmap_vggtgs.synthetic.reference_run import gaussians_from_depth
 from colmap_vggtgs.geometry import se3_exp
 from colmap_vggtgs.synthetic import make_sequence
 

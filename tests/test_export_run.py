@@ -1,4 +1,4 @@
-"""finalize.export_run on a small synthetic run: the undistortion that runs alongside the other
+"""export.export_run on a small synthetic run: the undistortion that runs alongside the other
 writers leaves the files the one-call writer does, and a failure on either side is handled.
 
 Two submaps over the synthetic sequence (ground-truth poses, camera and depth, Gaussians on the
@@ -17,10 +17,10 @@ import pytest
 from colmap_vggtgs.config import Settings
 from colmap_vggtgs.errors import ExportError
 from colmap_vggtgs.exporters import undistort
-from colmap_vggtgs.exporters.groundtruth import gaussians_from_depth
+from colmap_vggtgs.synthetic.reference_run import gaussians_from_depth
 from colmap_vggtgs.exporters.report import render_report_html
 from colmap_vggtgs.exporters.undistort import write_undistorted
-from colmap_vggtgs.finalize import export_run
+from colmap_vggtgs.export import export_run
 from colmap_vggtgs.geometry import Sim3
 from colmap_vggtgs.synthetic import make_sequence
 from colmap_vggtgs.types import SubmapResult
@@ -84,7 +84,7 @@ def test_a_failed_undistortion_is_a_warning(run_inputs, tmp_path, monkeypatch):
 
 
 def test_a_failed_model_stops_the_undistortion_and_leaves_no_temporary(run_inputs, tmp_path, monkeypatch):
-    import colmap_vggtgs.exporters.colmap_model as colmap_model
+    import colmap_vggtgs.export as colmap_model  # where export_run looks the writer up
 
     def fail(*a, **k):
         raise ExportError("cannot write the COLMAP model (simulated)")
@@ -100,7 +100,7 @@ def test_the_export_started_before_the_poses_are_final_writes_the_same_files(run
     """A GPU run starts the export's pose-free part (OUT/images, the undistorted images) once the
     BA is done, before alignment and tracking: the run folder is the one of the export in one go,
     and a run that stops before its export leaves no undistorted set and no temporary."""
-    from colmap_vggtgs.finalize import start_export
+    from colmap_vggtgs.export import start_export
 
     def start(out):
         return start_export(out, run_inputs["frames"], run_inputs["submaps"], run_inputs["settings"],

@@ -19,11 +19,11 @@ import torch
 from colmap_vggtgs.camera import Camera
 from colmap_vggtgs.config import ExportSettings
 from colmap_vggtgs.errors import ExportError
-from colmap_vggtgs.exporters.atomic import atomic_write_text, staging
+from colmap_vggtgs.io.atomic import atomic_write_text, staging
 from colmap_vggtgs.exporters.calibration import read_exported_camera, write_calibration
 from colmap_vggtgs.exporters.colmap_model import (
     _remove_outliers, colmap_camera_to_ours, read_colmap_model, write_colmap_model)
-from colmap_vggtgs.exporters.groundtruth import gaussians_from_depth
+from colmap_vggtgs.synthetic.reference_run import gaussians_from_depth
 from colmap_vggtgs.exporters.images import image_size_of, link_images
 from colmap_vggtgs.exporters.ply import gaussian_ply_attributes, read_gaussians_ply, write_gaussians_ply
 from colmap_vggtgs.exporters.trajectory import world_from_cam, write_trajectories

@@ -13,7 +13,7 @@ import torch
 from colmap_vggtgs.camera import Camera
 from colmap_vggtgs.config import BASettings
 from colmap_vggtgs.mapping import init_gaussians_from_prior, load_submap, save_submap
-from colmap_vggtgs.mapping.init import SH_C0
+from colmap_vggtgs.mapping.gaussian_init import SH_C0
 from colmap_vggtgs.mapping.losses import (depth_loss, iso_loss, normalized_confidence, rgb_loss,
                                           valid_image_mask)
 from colmap_vggtgs.types import Gaussians, SubmapResult, WindowPrior

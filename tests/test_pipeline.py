@@ -168,7 +168,7 @@ def test_loop_bridges_reuse_the_frontend_the_run_was_given(monkeypatch, tmp_path
     Regression: the bridges rebuilt the frontend from settings, which has no weights to
     resolve, and the run stopped at the first loop candidate with a WeightsError.
     """
-    import colmap_vggtgs.globalmap as globalmap
+    import colmap_vggtgs.align.sequence as globalmap
     from colmap_vggtgs.config import Settings
     from colmap_vggtgs.errors import WeightsError
     from colmap_vggtgs.pipeline import _align_submaps

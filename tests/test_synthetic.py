@@ -223,7 +223,7 @@ def test_write_and_frames(tmp_path):
 
 @pytest.mark.slow
 def test_speed_40_frames():
-    from colmap_vggtgs import synthetic
+    from colmap_vggtgs.synthetic import scene as synthetic
 
     synthetic._SEQ_CACHE.clear()
     t0 = time.process_time()

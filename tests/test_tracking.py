@@ -74,7 +74,7 @@ def test_submap_choice_and_keyframe_poses():
     # a failed window between them: frames of the gap go to the nearer submap in frames
     s2 = _submap_stub([30, 33, 36], 2)
     assert [submap_for_frame(i, [s0, s1, s2]) for i in (12, 13, 20, 21, 22, 29, 40)] == [1, 1, 1, 1, 2, 2, 2]
-    from colmap_vggtgs.finalize import frame_submap_assignment
+    from colmap_vggtgs.export import frame_submap_assignment
     from colmap_vggtgs.types import Frame
 
     frames = [Frame(index=i, name=str(i), path=None, timestamp=float(i)) for i in range(41)]

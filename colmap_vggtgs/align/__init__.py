@@ -17,7 +17,7 @@ Typical wiring (see pipeline.py)::
 """
 
 from .gna import GNAResult, align_consecutive, gna_refine
-from .init import camera_tied_from_views, camera_tied_init, depth_ratio_scale, find_shared_frames
+from .camera_tied import camera_tied_from_views, camera_tied_init, depth_ratio_scale, find_shared_frames
 from .loops import BridgeResult, LoopResult, colmap_bridge, verify_loop, vggt_bridge
 from .pose_graph import Edge, chain_from_edges, global_gaussians, optimize_pose_graph, sim3_exp, sim3_log
 from .retrieval import GlobalDescriptor, LoopCandidate, VLADDescriptor, find_loop_candidates

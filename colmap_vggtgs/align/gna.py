@@ -46,7 +46,7 @@ from ..config import GNASettings
 from ..geometry import Sim3
 from ..render import SH_C0
 from ..types import SubmapResult
-from .init import camera_center
+from .camera_tied import camera_center
 
 log = logging.getLogger(__name__)
 
@@ -417,7 +417,7 @@ def gna_refine(ref: SubmapResult, src: SubmapResult, init: Sim3, s0: Optional[fl
 def align_consecutive(ref: SubmapResult, src: SubmapResult, settings: GNASettings) -> GNAResult:
     """Sequential constraint ref_from_src between consecutive submaps: camera-tied init on the
     shared keyframes, then (when ``settings.enabled``) GNA scale refinement."""
-    from .init import camera_tied_init, find_shared_frames
+    from .camera_tied import camera_tied_init, find_shared_frames
 
     a, b = find_shared_frames(ref, src)  # the latest shared keyframe anchors GNA's selection
     init, s0 = camera_tied_init(ref, src)  # from every shared keyframe

@@ -32,7 +32,7 @@ from ..errors import AlignmentError, FrontendError
 from ..geometry import Sim3, rotation_angle_deg, se3_inverse
 from ..types import Frame, SubmapResult, WindowPrior
 from .gna import GNAResult, gna_refine
-from .init import camera_tied_from_views
+from .camera_tied import camera_tied_from_views
 from .pose_graph import Edge
 from .retrieval import LoopCandidate, root_sift
 

@@ -38,7 +38,7 @@ from ..config import BASettings
 from ..errors import OptimizationError
 from ..types import Gaussians, SubmapResult, WindowPrior
 from .densify import GAUSSIAN_FIELDS, GradientStats, densify_and_prune
-from .init import init_gaussians_from_prior
+from .gaussian_init import init_gaussians_from_prior
 from .losses import (apply_exposure, depth_loss, iso_loss, normalized_confidence, rgb_loss,
                      valid_image_mask)
 

@@ -34,8 +34,10 @@ from typing import Optional
 
 import numpy as np
 
-from .camera import Camera, pixel_grid
-from .types import Frame
+from ..camera import Camera, pixel_grid, undistort_pixels_np
+from ..geometry import se3_inverse
+from ..io.tum import write_tum
+from ..types import Frame
 
 logger = logging.getLogger(__name__)
 
@@ -391,8 +393,6 @@ def undistort_pixels_exact(camera: Camera, pixels: np.ndarray, tol: float = 1e-1
     the re-distorted point matches to ``tol``: the same result as
     :func:`colmap_vggtgs.camera.unproject_pixels`, iterated to convergence.
     """
-    from .camera import undistort_pixels_np
-
     xy, ok = undistort_pixels_np(camera, pixels, tol, max_iterations)
     if not ok.all():
         logger.warning("undistortion did not converge to %.1e for %d pixels", tol, int((~ok).sum()))
@@ -521,8 +521,6 @@ class SyntheticSequence:
 
     def world_from_cam(self) -> np.ndarray:
         """[N, 4, 4] camera-to-world poses."""
-        from .geometry import se3_inverse
-
         return se3_inverse(self.cam_from_world)
 
     def corner_points(self) -> np.ndarray:
@@ -533,8 +531,6 @@ class SyntheticSequence:
         """Write ``NNNNNN.png`` images, ``groundtruth.txt`` (TUM, camera-to-world,
         ``t tx ty tz qx qy qz qw``) and ``calibration.json``. Returns the folder."""
         import cv2
-
-        from .io.tum import write_tum
 
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)

@@ -13,11 +13,15 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-from colmap_vggtgs.camera import Camera, backproject_depth
-from colmap_vggtgs.config import ExportSettings
-from colmap_vggtgs.types import Frame, Gaussians
-
-from .ply import write_gaussians_ply
+from ..camera import Camera, backproject_depth
+from ..config import ExportSettings
+from ..exporters.calibration import write_calibration
+from ..exporters.colmap_model import write_colmap_model
+from ..exporters.images import link_images
+from ..exporters.ply import write_gaussians_ply
+from ..exporters.trajectory import write_trajectories
+from ..exporters.undistort import write_undistorted
+from ..types import Frame, Gaussians
 
 SH_C0 = 0.28209479177387814
 
@@ -68,12 +72,6 @@ def write_reference_run(out_dir: str | os.PathLike, frames: Sequence[Frame], cam
 
     The frames need files (or ``load_image``). Returns ``out_dir``.
     """
-    from .calibration import write_calibration
-    from .colmap_model import write_colmap_model
-    from .images import link_images
-    from .trajectory import write_trajectories
-    from .undistort import write_undistorted
-
     settings = settings or ExportSettings()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -14,11 +14,16 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
-from .background import TimedWorker
-from .config import Settings
-from .errors import AlignmentError
-from .geometry import Sim3
-from .types import SubmapResult
+from ..background import TimedWorker
+from ..config import Settings
+from ..errors import AlignmentError
+from ..geometry import Sim3, se3_inverse
+from ..types import SubmapResult
+from .camera_tied import shared_frames
+from .gna import GNAResult, align_consecutive
+from .loops import colmap_bridge, verify_loop, vggt_bridge
+from .pose_graph import Edge, chain_from_edges, optimize_pose_graph
+from .retrieval import VLADDescriptor, find_loop_candidates
 
 log = logging.getLogger(__name__)
 
@@ -35,8 +40,6 @@ class AlignmentPrefetch:
     """
 
     def __init__(self, settings: Settings) -> None:
-        from .align.retrieval import VLADDescriptor
-
         self.settings = settings
         self._worker = TimedWorker("colmap-vggtgs-align")
         self._vlad = VLADDescriptor()  # only its feature parameters are used here
@@ -83,8 +86,6 @@ class AlignmentPrefetch:
         futs = [self._features.get(i) for i in order]
         if not order or None in futs:
             return
-        from .align.retrieval import VLADDescriptor
-
         # the features were submitted earlier to this one-thread pool: they are done first
         self._vocabulary = (order, self._submit(lambda: VLADDescriptor().fit_describe_features(
             [f.result() for f in futs])))
@@ -115,8 +116,6 @@ class AlignmentPrefetch:
         for a, b in ([(left, submap), (submap, right)] if submap is not None else [(left, right)]):
             if a is None or b is None or (a.index, b.index) in self._links or not _shares_keyframe(a, b):
                 continue
-            from .align.gna import align_consecutive
-
             self._links[(a.index, b.index)] = self._submit(align_consecutive, a, b, self.settings.gna)
 
     def link(self, ref: SubmapResult, src: SubmapResult):
@@ -147,9 +146,6 @@ def align_sequence(submaps: list[SubmapResult], source, settings: Settings, devi
     COLMAP-style bridge by feature matching and absolute pose).
     ``prefetch``: work already started for these submaps (same results, sooner).
     """
-    from .align.gna import GNAResult, align_consecutive
-    from .align.pose_graph import Edge, chain_from_edges, optimize_pose_graph
-
     n = len(submaps)
     report: dict[str, Any] = {"sequential": [], "loops": [], "breaks": []}
     edges: list[Edge] = []
@@ -202,9 +198,6 @@ def bridge_gap(ref: SubmapResult, src: SubmapResult, source, min_inliers: int = 
     continuity: ``src``'s first camera is put on ``ref``'s last camera, with the scale from the
     ratio of the two submaps' median rendered depths.
     """
-    from .align.loops import colmap_bridge
-    from .geometry import se3_inverse
-
     i_ref = int(np.argmax(ref.frame_indices))
     i_src = int(np.argmin(src.frame_indices))
     why = ""
@@ -239,8 +232,6 @@ def _median_depth(res: SubmapResult) -> float:
 def _describe(submaps, images_of: Callable[[int], np.ndarray], prefetch: Optional[AlignmentPrefetch]):
     """VLAD descriptors [sum of S_k, D] of every submap's keyframes, the vocabulary fit on them
     (from the prefetched features where there are)."""
-    from .align.retrieval import VLADDescriptor
-
     vlad = VLADDescriptor()
     feats = []
     for k, res in enumerate(submaps):
@@ -255,10 +246,6 @@ def _loops(submaps, source, settings: Settings, chain: list[Sim3], report: dict,
     """Retrieval, bridge and GNA verification for every submap; accepted edges."""
     if not settings.loops.enabled or len(submaps) < settings.loops.min_submap_gap + 1:
         return []
-    from .align.init import shared_frames
-    from .align.loops import colmap_bridge, verify_loop, vggt_bridge
-    from .align.retrieval import find_loop_candidates
-
     loaded: dict[int, np.ndarray] = {}
 
     def images_of(k: int) -> np.ndarray:  # submap k's keyframe images, read when first needed
@@ -281,8 +268,6 @@ def _loops(submaps, source, settings: Settings, chain: list[Sim3], report: dict,
     exclude = [[b for _, b in shared_frames(submaps[k - 1], res)] if k > 0 else []
                for k, res in enumerate(submaps)]
     accepted = []
-    from .align.pose_graph import Edge
-
     for q in range(len(submaps)):
         cand = find_loop_candidates(desc, q, settings.loops, exclude_frames=exclude)
         if cand is None:

@@ -34,12 +34,14 @@ from typing import Optional
 
 import numpy as np
 
-from colmap_vggtgs.camera import CALIB_NAMES, Camera
-from colmap_vggtgs.errors import EvaluationError
-from colmap_vggtgs.geometry import rotation_angle_deg, rotation_between
-
-from .atomic import atomic_write_json
-from .colmap_model import colmap_camera_to_ours
+from ..camera import CALIB_NAMES, Camera
+from ..errors import EvaluationError
+from ..exporters.colmap_model import colmap_camera_to_ours, read_colmap_model
+from ..geometry import rotation_angle_deg, rotation_between
+from ..io.atomic import atomic_write_json
+from ..io.tum import read_tum
+from .calibration import calibration_errors as grid_calibration_errors
+from .trajectory import ate
 
 log = logging.getLogger(__name__)
 
@@ -57,9 +59,7 @@ def calibration_errors(cam: Camera, ref: Camera) -> dict:
     rays projected through ``cam``; ray angle at the same pixel; ``cam`` rescaled to ``ref``'s
     size; grid points outside either model's monotonic field of view are left out).
     """
-    from colmap_vggtgs.eval.calibration import calibration_errors as _errors
-
-    e = _errors(ref, cam)
+    e = grid_calibration_errors(ref, cam)
     n = max(e.num_points, 1)
     valid = 1.0 - e.num_failed / n
     if valid <= 0:
@@ -90,8 +90,6 @@ def pose_agreement(est: dict[str, np.ndarray], ref: dict[str, np.ndarray]) -> di
         out.update(ate_rmse=None, ate_relative=None, rotation_deg_mean=None, rotation_deg_max=None,
                    rotation_deg_mean_sim3=None, scale=None)
         return out
-    from colmap_vggtgs.eval.trajectory import ate  # the definition `evaluate` uses (evo's APE, -as)
-
     Te, Tr = np.stack([est[n] for n in names]), np.stack([ref[n] for n in names])
     ce, Re = _centres_and_rotations(Te)
     cr, Rr = _centres_and_rotations(Tr)
@@ -136,8 +134,6 @@ def _name_timestamps(out_dir: Path, rec) -> dict[str, float]:
     ts = None
     traj = out_dir / "trajectory.tum"
     if traj.exists():
-        from colmap_vggtgs.io.tum import read_tum
-
         try:
             t, _ = read_tum(traj)
             if len(t) == len(names_by_id):
@@ -177,8 +173,6 @@ def load_gt_poses(gt: str | os.PathLike, name_timestamps: dict[str, float], max_
         by_base = {Path(k).name: v for k, v in out.items()}
         return {n: out.get(n, by_base.get(Path(n).name)) for n in name_timestamps
                 if n in out or Path(n).name in by_base}
-    from colmap_vggtgs.io.tum import read_tum
-
     t, world_from_cam = read_tum(gt)
     if association == "index":
         return {n: np.linalg.inv(world_from_cam[k]) for k, n in enumerate(name_timestamps) if k < len(t)}
@@ -335,8 +329,6 @@ def compare_with_colmap(out_dir: str | os.PathLike, images_dir: str | os.PathLik
     Returns the result dict that is also written to ``OUT/compare.json``; its ``"table"`` is the
     side-by-side text for the terminal (the CLI prints it; the library only logs it).
     """
-    from .colmap_model import read_colmap_model
-
     out_dir = Path(out_dir)
     model_dir = out_dir / "sparse" / "0"
     if not model_dir.is_dir():

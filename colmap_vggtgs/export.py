@@ -1,4 +1,4 @@
-"""Export stage: everything a finished run folder holds, written atomically.
+"""Export stage (``export_run``): everything a finished run folder holds, written atomically.
 
 Each writer writes to a temporary name and renames; ``OUT/COMPLETE`` is written by
 the pipeline only after this returns.
@@ -7,8 +7,8 @@ the pipeline only after this returns.
 from __future__ import annotations
 
 import logging
-from pathlib import Path
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
@@ -17,6 +17,15 @@ from .camera import Camera
 from .camera_fit import consensus_camera, refit_camera
 from .config import Settings
 from .geometry import Sim3
+from . import runfolder
+from .exporters.calibration import write_calibration
+from .exporters.colmap_model import colmap_frames_model, write_colmap_model
+from .exporters.images import link_images
+from .exporters.ply import write_gaussians_ply
+from .exporters.report import make_summary, report_figures, write_report
+from .exporters.trajectory import write_trajectories
+from .exporters.undistort import UndistortedWriter
+from .tracking import submap_for_frame
 from .types import Frame, Gaussians, SubmapResult
 
 log = logging.getLogger(__name__)
@@ -25,8 +34,6 @@ log = logging.getLogger(__name__)
 def frame_submap_assignment(frames: Sequence[Frame], submaps: Sequence[SubmapResult]) -> np.ndarray:
     """[N] index into ``submaps`` of the local submap of each frame, the one tracking used
     (:func:`~colmap_vggtgs.tracking.submap_for_frame`)."""
-    from .tracking import submap_for_frame
-
     return np.array([submap_for_frame(i, submaps) for i in range(len(frames))], dtype=np.int64)
 
 
@@ -71,9 +78,6 @@ def start_export(out_dir: Path, frames: list[Frame], submaps: list[SubmapResult]
 
     The pipeline calls it once the bundle adjustments are done on a GPU run, so the warping
     uses the CPU cores that the alignment and the tracking leave idle."""
-    from .exporters.colmap_model import colmap_frames_model
-    from .exporters.images import link_images
-
     ex = settings.export
     model = ex.camera_model
     camera, refit_rms = export_camera(submaps, model)
@@ -112,13 +116,6 @@ def export_run(*, out_dir: Path, input_path: Path, frames: list[Frame], load_ima
     draws the report's figures; the undistorted model follows ``OUT/sparse/0``. The files are
     those of writing everything one after the other.
     """
-    from .exporters.calibration import write_calibration
-    from .exporters.colmap_model import write_colmap_model
-    from .exporters.ply import write_gaussians_ply
-    from .exporters.report import make_summary, report_figures, write_report
-    from .exporters.trajectory import write_trajectories
-    from . import runfolder
-
     out_dir = Path(out_dir)
     ex = settings.export
     model = ex.camera_model
@@ -202,8 +199,6 @@ def export_run(*, out_dir: Path, input_path: Path, frames: list[Frame], load_ima
 
 def _start_undistorted(out_dir: Path, frames_model, events: list[dict]):
     """An UndistortedWriter started on ``frames_model``, or None (with a warning) if it cannot start."""
-    from .exporters.undistort import UndistortedWriter
-
     try:
         return UndistortedWriter(out_dir, frames_model)
     except Exception as e:  # the distorted model is the product; this is a convenience copy
