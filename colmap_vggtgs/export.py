@@ -17,6 +17,7 @@ from .camera import Camera
 from .camera_fit import consensus_camera, refit_camera
 from .config import Settings
 from .geometry import Sim3
+from .io.atomic import atomic_write_json
 from . import runfolder
 from .exporters.calibration import write_calibration
 from .exporters.colmap_model import colmap_frames_model, write_colmap_model
@@ -192,7 +193,7 @@ def export_run(*, out_dir: Path, input_path: Path, frames: list[Frame], load_ima
                                  "t": np.asarray(G.t).tolist()} for sub, G in zip(submaps, world_from_submap)]}
     summary["export"] = {"camera_refit_rms_px": refit_rms, "image_size": list(original_size)}
     write_report(out_dir, summary, figures)
-    runfolder.write_json_atomic(out_dir / "summary.json", summary)
+    atomic_write_json(out_dir / "summary.json", summary)
     runfolder.update_state(out_dir, timings={**timings, "total": elapsed}, frontend=frontend)
     return summary
 

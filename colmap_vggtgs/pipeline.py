@@ -158,7 +158,7 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
             log.info("resuming the run in %s", out_dir)
         torch.manual_seed(settings.seed)
         np.random.seed(settings.seed)
-        runfolder.write_text_atomic(out_dir / "config.yaml", settings.to_yaml())
+        runfolder.write_config(out_dir, settings.to_yaml())
         runfolder.update_state(out_dir, input=str(input_path.resolve()), complete=False, stage="frames",
                                device=str(device))
 
@@ -172,7 +172,7 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
 
         local = workers == 1 and not ray_address
         processes = distributed.local_processes(settings.ba.processes, device) if local else 1
-        if processes > 1 and not _every_submap_saved(out_dir, resume, len(source.frames)):
+        if processes > 1 and not (resume and runfolder.every_submap_saved(out_dir, len(source.frames))):
             executor = distributed.LocalProcessExecutor(processes, device, warm_up=(settings.ba, *source.size))
         # With the BA in this process the GPU warms up here while keyframes are selected
         # (started during the frame listing it slowed that down 5x on an H100 box). With BA
@@ -190,8 +190,8 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         from .submaps import WindowFeed
 
         kf_path = out_dir / "keyframes.json"
-        kf_state = _load_json(kf_path) if resume else None
-        if kf_state and kf_state.get("num_frames") == len(frames):
+        kf_state = runfolder.load_keyframes(out_dir, len(frames)) if resume else None
+        if kf_state:
             feed = WindowFeed(kf_state["windows"])
             feed.keyframes = kf_state["keyframes"]
             log.info("resume: %d keyframes and %d windows from %s", len(feed.keyframes), feed.total, kf_path)
@@ -315,8 +315,7 @@ def _select_keyframes(frames, source, settings: Settings, out_dir: Path, progres
         if len(keyframes) < 2:
             raise InputError(f"fewer than two usable keyframes ({len(keyframes)}) in {len(frames)} frames: "
                              "the camera must move; give more frames or a video with motion")
-        runfolder.write_json_atomic(out_dir / "keyframes.json", {"num_frames": len(frames), "keyframes": keyframes,
-                                                                  "windows": windows})
+        runfolder.write_keyframes(out_dir, len(frames), keyframes, windows)
         log.info("%d keyframes in %d windows", len(keyframes), len(windows))
 
     if stream:
@@ -338,23 +337,6 @@ def _attach_run_log(out_dir: Path) -> logging.Handler:
     if root.level == logging.NOTSET or root.level > logging.DEBUG:
         root.setLevel(logging.DEBUG)
     return h
-
-
-def _load_json(path: Path):
-    import json
-
-    try:
-        return json.loads(Path(path).read_text())
-    except (OSError, ValueError):
-        return None
-
-
-def _every_submap_saved(out_dir: Path, resume: bool, num_frames: int) -> bool:
-    """A resumed run whose windows all have their submap folder (a re-export): no BA to run."""
-    kf_state = _load_json(out_dir / "keyframes.json") if resume else None
-    if not kf_state or kf_state.get("num_frames") != num_frames:
-        return False
-    return all((out_dir / "submaps" / f"{wi:03d}").is_dir() for wi in range(len(kf_state.get("windows", []))))
 
 
 class _WarmUp:

@@ -20,13 +20,13 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import shutil
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 from .errors import InputError
+from .io.atomic import atomic_write_json, atomic_write_text
 
 log = logging.getLogger(__name__)
 
@@ -87,18 +87,40 @@ def prepare(out: Path, input_path: Path, *, overwrite: bool, resume: bool) -> di
     return state
 
 
-def write_json_atomic(path: Path, data: Any) -> None:
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=2, default=_json_default))
-    os.replace(tmp, path)
+def write_config(out: Path, settings_yaml: str) -> None:
+    """``OUT/config.yaml``: the resolved settings of the run."""
+    atomic_write_text(Path(out) / "config.yaml", settings_yaml)
 
 
-def write_text_atomic(path: Path, text: str) -> None:
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+def load_json(path: Path) -> Optional[Any]:
+    """The JSON content of ``path``, or None when it is missing or unreadable."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def load_keyframes(out: Path, num_frames: int) -> Optional[dict[str, Any]]:
+    """``OUT/keyframes.json`` (``keyframes``, ``windows``) when it was written for ``num_frames`` frames."""
+    state = load_json(Path(out) / "keyframes.json")
+    if not state or state.get("num_frames") != num_frames:
+        return None
+    return state
+
+
+def write_keyframes(out: Path, num_frames: int, keyframes: list[int], windows: list[list[int]]) -> None:
+    """``OUT/keyframes.json``: the selected keyframes and windows, for ``--resume``."""
+    atomic_write_json(Path(out) / "keyframes.json", {"num_frames": num_frames, "keyframes": keyframes,
+                                                     "windows": windows})
+
+
+def every_submap_saved(out: Path, num_frames: int) -> bool:
+    """Whether every window of ``OUT/keyframes.json`` has its ``OUT/submaps/NNN`` (a resumed
+    run with no bundle adjustment left to run: a re-export)."""
+    state = load_keyframes(out, num_frames)
+    if state is None:
+        return False
+    return all((Path(out) / "submaps" / f"{wi:03d}").is_dir() for wi in range(len(state.get("windows", []))))
 
 
 def update_state(out: Path, **fields: Any) -> dict[str, Any]:
@@ -109,34 +131,10 @@ def update_state(out: Path, **fields: Any) -> dict[str, Any]:
         state = {}
     state.update(fields)
     state["updated"] = time.strftime("%Y-%m-%dT%H:%M:%S")
-    write_json_atomic(p, state)
+    atomic_write_json(p, state)
     return state
-
-
-def publish(staging: Path, out: Path) -> None:
-    """Move every entry of the staging folder into OUT, replacing older ones."""
-    for entry in sorted(Path(staging).iterdir()):
-        dst = Path(out) / entry.name
-        if dst.is_symlink() or dst.is_file():
-            dst.unlink()
-        elif dst.is_dir():
-            shutil.rmtree(dst)
-        os.replace(entry, dst)
-    shutil.rmtree(staging, ignore_errors=True)
 
 
 def mark_complete(out: Path) -> None:
     update_state(out, complete=True, stage="complete")
-    write_text_atomic(Path(out) / COMPLETE, time.strftime("%Y-%m-%dT%H:%M:%S\n"))
-
-
-def _json_default(o):
-    import numpy as np
-
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+    atomic_write_text(Path(out) / COMPLETE, time.strftime("%Y-%m-%dT%H:%M:%S\n"))

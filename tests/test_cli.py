@@ -169,7 +169,7 @@ def test_full_disk_is_one_line_and_leaves_no_model(tmp_path, capsys, monkeypatch
     def full(*a, **k):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp_path / "out" / "config.yaml"))
 
-    monkeypatch.setattr(rf, "write_text_atomic", full)
+    monkeypatch.setattr(rf, "atomic_write_text", full)
     _write_png(tmp_path / "in" / "a.png")
     _write_png(tmp_path / "in" / "b.png", seed=1)
     code, _, err = _run(["reconstruct", tmp_path / "in", tmp_path / "out", "--device", "cpu"], capsys)

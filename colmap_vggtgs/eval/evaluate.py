@@ -7,15 +7,15 @@ prints a table and writes ``OUT/metrics.json``.
 
 from __future__ import annotations
 
-import json
 import logging
-import os
 from pathlib import Path
 
 import numpy as np
 
 from ..camera import Camera
 from ..errors import EvaluationError, InputError
+from ..io.atomic import atomic_write_json
+from ..io.tum import read_tum
 from .calibration import calibration_errors, read_calibration_json, read_estimated_camera
 from .trajectory import ALIGNMENTS, evaluate_trajectory
 
@@ -25,8 +25,6 @@ GT_TIMESTAMPS = ("stamp", "index")
 
 
 def _read_traj(path: Path, what: str):
-    from ..io.tum import read_tum
-
     try:
         return read_tum(path)
     except InputError as e:
@@ -93,7 +91,7 @@ def evaluate(out_dir, gt_path, gt_calib=None, gt_timestamps: str = "stamp", delt
     if echo:
         print(metrics["table"])
     if write:
-        _write_json_atomic(out_dir / "metrics.json", {k: v for k, v in metrics.items() if k != "table"})
+        atomic_write_json(out_dir / "metrics.json", {k: v for k, v in metrics.items() if k != "table"})
         logger.info("metrics written to %s", out_dir / "metrics.json")
     return metrics
 
@@ -124,17 +122,3 @@ def format_table(m: dict) -> str:
     lines = [f"{'metric':<{w0}}  {'value':>{w1}}  note", "-" * (w0 + w1 + 8)]
     lines += [f"{a:<{w0}}  {b:>{w1}}  {c}".rstrip() for a, b, c in rows]
     return "\n".join(lines)
-
-
-def _write_json_atomic(path: Path, data: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=_json_default))
-    os.replace(tmp, path)
-
-
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
