@@ -12,20 +12,25 @@ import errno
 import logging
 import sys
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Optional, Sequence, get_args
+
+# light (dataclasses and the error classes): --help stays instant
+from colmap_vggtgs.config import (DeviceName, ExportCameraModel, PresetName, Settings, UserFrontendKind,
+                                   parse_set_items)
+from colmap_vggtgs.errors import ColmapVggtgsError, InputError
 
 log = logging.getLogger("colmap_vggtgs")
 
 
 def _add_settings_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("settings")
-    g.add_argument("--preset", choices=["default", "accurate", "paper"], default=None,
+    g.add_argument("--preset", choices=get_args(PresetName), default=None,
                    help="named settings preset (default: default; accurate: default plus a global bundle "
                         "adjustment of the keyframes, with the other frames interpolated between them, "
                         "minutes slower on a long sequence; paper: the paper's "
                         "hyper-parameters, 640 px working size, slower)")
     g.add_argument("--config", type=Path, help="YAML file of setting overrides, e.g. 'ba: {iterations: 300}'")
-    g.add_argument("--device", choices=["auto", "cpu", "cuda"], default=None,
+    g.add_argument("--device", choices=get_args(DeviceName), default=None,
                    help="where to compute (auto: CUDA when available, with CPU-appropriate settings otherwise)")
     g.add_argument("--max-size", type=int, help="longest side of the working resolution in pixels (0: input size)")
     g.add_argument("--seed", type=int, help="random seed")
@@ -49,9 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("out", type=Path, help="output run folder")
     r.add_argument("--overwrite", action="store_true", help="replace an existing run in OUT")
     r.add_argument("--resume", action="store_true", help="continue an interrupted run in OUT")
-    r.add_argument("--frontend", choices=["auto", "vggt", "colmap"], help="prior provider (default auto)")
+    r.add_argument("--frontend", choices=get_args(UserFrontendKind), help="prior provider (default auto)")
     r.add_argument("--vggt-weights", type=Path, help="VGGT-1B checkpoint (model.pt or model.safetensors)")
-    r.add_argument("--camera-model", choices=["OPENCV", "FULL_OPENCV"],
+    r.add_argument("--camera-model", choices=get_args(ExportCameraModel),
                    help="exported COLMAP camera model (OPENCV: gsplat/nerfstudio; FULL_OPENCV keeps k3)")
     r.add_argument("--per-submap-cameras", action="store_true", help="one COLMAP camera per submap")
     r.add_argument("--text", action="store_true", help="also write the COLMAP model as text")
@@ -90,8 +95,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _settings_from_args(args):
-    from colmap_vggtgs.config import Settings
-
     s = Settings.from_preset(args.preset or "default")
     config_keys: set = set()
     if args.config is not None:
@@ -124,8 +127,6 @@ def _settings_from_args(args):
             put("export", "per_submap_cameras", True)
         if args.no_undistorted:
             put("export", "undistorted", False)
-    from colmap_vggtgs.config import parse_set_items
-
     for section, values in parse_set_items(args.set).items():
         ov.setdefault(section, {}).update(values)
     user_keys = {(sec, k) for sec, v in ov.items() if isinstance(v, dict) for k in v} | config_keys
@@ -168,17 +169,16 @@ def _setup_console_logging(verbose: bool) -> None:
 
 
 def _cmd_reconstruct(args) -> int:
+    from colmap_vggtgs.exporters.report import format_summary_table
     from colmap_vggtgs.pipeline import reconstruct
 
     settings, user_keys = _settings_from_args(args)
     if args.overwrite and args.resume:
-        from colmap_vggtgs.errors import InputError
-
         raise InputError("--overwrite and --resume exclude each other: choose one")
     result = reconstruct(args.images, args.out, settings, overwrite=args.overwrite, resume=args.resume,
                          progress=not args.quiet, user_keys=user_keys, workers=args.workers,
                          ray_address=args.ray_address)
-    print(result.summary_table)
+    print(format_summary_table(result.summary))
     return 0
 
 
@@ -210,8 +210,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         parser.print_help()
         return 2
     _setup_console_logging(getattr(args, "verbose", False))
-    from colmap_vggtgs.errors import ColmapVggtgsError
-
     try:
         return {"reconstruct": _cmd_reconstruct, "evaluate": _cmd_evaluate, "compare": _cmd_compare}[args.command](args)
     except ColmapVggtgsError as e:

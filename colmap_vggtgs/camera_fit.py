@@ -15,6 +15,7 @@ import logging
 from typing import Sequence
 
 import numpy as np
+from scipy.optimize import least_squares
 
 from .camera import CALIB_NAMES, Camera
 
@@ -70,8 +71,6 @@ def refit_camera(camera: Camera, hold_zero: Sequence[str] = ("k3",)) -> tuple[Ca
     hold = [n for n in hold_zero if abs(getattr(camera, n)) > 0]
     if not hold:
         return camera, 0.0
-    from scipy.optimize import least_squares
-
     xy, px = _grid_rays(camera, 61, 46)
     r2_max = camera.max_radius2()
     keep = (xy ** 2).sum(1) < r2_max

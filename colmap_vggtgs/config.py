@@ -1,7 +1,7 @@
 """Settings: nested dataclasses whose defaults are the paper's values.
 
 ``Settings.from_preset("default")`` gives the named preset a run starts from (``default``:
-budgets and working size measured best on real data; ``accurate``: ``default`` plus the global
+budgets and working size chosen on real data, docs/experiments.md; ``accurate``: ``default`` plus the global
 keyframe bundle adjustment; ``paper``: the dataclass defaults); ``settings.merged(dict)``
 applies overrides (from ``--config file.yaml`` or CLI flags) with validation;
 ``settings.to_yaml()`` is what a run writes to ``OUT/config.yaml``.
@@ -14,11 +14,23 @@ import dataclasses
 import logging
 from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Literal, Optional, get_args
 
 from .errors import ConfigError
 
 log = logging.getLogger(__name__)
+
+# The modes of the settings; the CLI derives its choices from these.
+PresetName = Literal["default", "accurate", "paper"]
+DeviceName = Literal["auto", "cpu", "cuda"]  # a Settings.device may also name one GPU: "cuda:K"
+UserFrontendKind = Literal["auto", "vggt", "colmap"]
+FrontendKind = Literal[UserFrontendKind, "synthetic"]  # "synthetic": ground-truth priors (tests)
+ColmapCameraModel = Literal["SIMPLE_RADIAL", "OPENCV", "SIMPLE_PINHOLE", "PINHOLE", "RADIAL"]
+PoseRefinement = Literal["auto", "on", "off"]
+RenderBackend = Literal["auto", "gsplat", "torch", "torch-ops"]
+LoopLoss = Literal["huber", "cauchy"]
+TrackingOptimizer = Literal["adam", "lbfgs"]
+ExportCameraModel = Literal["OPENCV", "FULL_OPENCV"]
 
 
 @dataclass
@@ -57,7 +69,7 @@ class KeyframeSettings:
 @dataclass
 class WindowSettings:
     size: int = 24  # S: new keyframes per submap window
-    overlap: int = 1  # O: keyframes shared with the previous window (paper: 1; 3 was worse on fr1/rpy)
+    overlap: int = 1  # O: keyframes shared with the previous window (paper: 1; 3 was worse, docs/experiments.md)
     min_tail: int = 3  # a last window with fewer new keyframes is merged into the previous one
 
     def validate(self) -> None:
@@ -69,10 +81,10 @@ class WindowSettings:
 
 @dataclass
 class FrontendSettings:
-    kind: str = "auto"  # auto | vggt | colmap (auto: vggt when weights resolve, else colmap)
+    kind: FrontendKind = "auto"  # auto: vggt when weights resolve, else colmap
     vggt_weights: Optional[str] = None  # path to model.pt / model.safetensors of facebook/VGGT-1B
     vggt_chunk: int = 8  # frames per DPT head chunk
-    colmap_camera_model: str = "SIMPLE_RADIAL"  # shared camera model in the COLMAP frontend
+    colmap_camera_model: ColmapCameraModel = "SIMPLE_RADIAL"  # shared camera model in the COLMAP frontend
     colmap_max_features: int = 4096  # SIFT features per image
     colmap_exhaustive: bool = True  # exhaustive matching inside each window (else sequential)
     # re-adjust a window's SfM model with the sequence's self-calibrated focal fixed when its
@@ -85,8 +97,8 @@ class FrontendSettings:
     # frames become non-keyframes, tracked against the neighbouring submaps)
     colmap_min_registered: float = 0.4
     # frames of a window's model whose 3D points lie more than this factor off the window's median
-    # depth are dropped from it (misregistered: they become non-keyframes; 0: keep them). fr1/rpy:
-    # good frames within 0.5-2x of the median, the misregistered ones 20-25x nearer
+    # depth are dropped from it (misregistered: they become non-keyframes; 0: keep them); the
+    # factor separates good from misregistered frames on real data (docs/experiments.md)
     colmap_max_depth_ratio: float = 10.0
     # compute the next windows' priors while the current window's BA runs (frontends that can:
     # the COLMAP frontend); the results are those of the one-by-one order
@@ -96,10 +108,8 @@ class FrontendSettings:
     colmap_workers: int = 0
 
     def validate(self) -> None:
-        _check(self.kind in ("auto", "vggt", "colmap", "synthetic"),
-               f"frontend.kind must be auto, vggt or colmap, got {self.kind!r}")
-        _check(self.colmap_camera_model in ("SIMPLE_RADIAL", "OPENCV", "SIMPLE_PINHOLE", "PINHOLE", "RADIAL"),
-               "frontend.colmap_camera_model must be a COLMAP model name")
+        _check_choice(self.kind, FrontendKind, "frontend.kind", shown=UserFrontendKind)
+        _check_choice(self.colmap_camera_model, ColmapCameraModel, "frontend.colmap_camera_model")
         _check(0.0 <= self.colmap_refix_focal, "frontend.colmap_refix_focal must be >= 0")
         _check(0.0 <= self.colmap_min_registered <= 1.0, "frontend.colmap_min_registered must be in [0, 1]")
         _check(self.colmap_max_depth_ratio == 0 or self.colmap_max_depth_ratio > 1,
@@ -124,10 +134,10 @@ class BASettings:
     s_k: float = 2.0  # range of k1, k2, k3 (k = s_k tanh(rho))
     s_p: float = 0.05  # range of p1, p2
     # refine the window's poses (frame 0 stays fixed): on | off | auto (off for the COLMAP
-    # frontend's priors, which SfM has already bundle-adjusted on SIFT reprojection: on fr1/rpy
-    # the photometric refinement moved them away from the ground truth, see the README; on for
+    # frontend's priors, which SfM has already bundle-adjusted on SIFT reprojection, and which the
+    # photometric refinement moved away from the ground truth: docs/experiments.md; on for
     # VGGT's feed-forward poses, as in the paper)
-    refine_poses: str = "auto"
+    refine_poses: PoseRefinement = "auto"
     optimize_calibration: bool = True  # refine focal lengths and principal point
     optimize_distortion: bool = True  # refine k1, k2, k3, p1, p2
     optimize_exposure: bool = True  # per-frame affine exposure
@@ -156,16 +166,16 @@ class BASettings:
     seed: int = 0  # view sampling and split noise (combined with the submap index)
     nan_lr_factor: float = 0.5  # learning rates are multiplied by this after a reverted step
     max_nan_reverts: int = 20  # stop the BA (status "degenerate") after this many reverts
-    render_backend: str = "auto"  # auto (gsplat on CUDA, torch elsewhere) | gsplat | torch | torch-ops
+    render_backend: RenderBackend = "auto"  # auto: gsplat on CUDA, torch elsewhere
     render_tile_size: int = 0  # rasterizer tile edge (px); 0: the backend default (16 gsplat, 32 C++ CPU, 4 torch-ops)
     # BA worker processes on this machine, sharing its GPU (a submap BA iteration is bound by
-    # the host's kernel launches, not by the GPU). 0: automatic (distributed.AUTO_GPU_PROCESSES
+    # the host's kernel launches, not by the GPU). 0: automatic (runtime.executors.AUTO_GPU_PROCESSES
     # on CUDA, in process on the CPU); 1: in process. Ignored with --workers / --ray-address.
     processes: int = 0
 
     def validate(self) -> None:
         _check(self.iterations >= 0, "ba.iterations must be >= 0")
-        _check(self.refine_poses in ("auto", "on", "off"), "ba.refine_poses must be auto, on or off")
+        _check_choice(self.refine_poses, PoseRefinement, "ba.refine_poses")
         _check(self.processes >= 0, "ba.processes must be >= 0 (0: automatic, 1: in process)")
         _check(0.0 <= self.lambda_dssim <= 1.0, "ba.lambda_dssim must be in [0, 1]")
         _check(self.depth_huber >= 0, "ba.depth_huber must be >= 0 (0: plain square)")
@@ -173,8 +183,7 @@ class BASettings:
         _check(self.init_scale_factor > 0, "ba.init_scale_factor must be > 0")
         _check(self.s_k > 0 and self.s_p > 0, "ba.s_k and ba.s_p must be > 0")
         _check(self.sh_degree in (0, 1, 2, 3), "ba.sh_degree must be 0..3")
-        _check(self.render_backend in ("auto", "gsplat", "torch", "torch-ops"),
-               "ba.render_backend must be auto, gsplat, torch or torch-ops")
+        _check_choice(self.render_backend, RenderBackend, "ba.render_backend")
         _check(self.views_per_iter >= 0, "ba.views_per_iter must be >= 0")
         _check(0 < self.nan_lr_factor <= 1, "ba.nan_lr_factor must be in (0, 1]")
 
@@ -197,12 +206,9 @@ class GNASettings:
     u_tol: float = 1e-4  # convergence tolerance on u = log s
     min_selected: int = 50  # GNA fails (success=False) with fewer selected Gaussians on either side
     inlier_mahalanobis: float = 9.0  # a Gaussian "has a counterpart" if its best d^T S^-1 d is at most this
-    # Loop verification: GNA "succeeds" when both hold at s* (worse direction, weighted).
-    # Synthetic: same scene 0.99 / 0.64, other scene 0.41-0.51 / 0.02-0.06; fr1/rpy (COLMAP
-    # frontend) retrieved loops 0.16-0.78 / 0.30-0.65, consecutive submaps 0.13-0.74 / 0.17-0.63.
-    # share of Gaussians with a counterpart (an overlap exists; the colour check rejects other
-    # scenes): fr1/rpy's loop 4 <-> 2 gives 14-16 % from run to run (GPU BA is not bitwise
-    # repeatable), so 0.15 accepted it in some runs only (ATE 0.036 with it, 0.041-0.042 m without)
+    # Loop verification: GNA "succeeds" when both hold at s* (worse direction, weighted); the
+    # thresholds sit between same-scene and other-scene values measured (docs/experiments.md).
+    # share of Gaussians with a counterpart (an overlap exists; the colour check rejects other scenes)
     min_inlier_fraction: float = 0.10
     min_color_correlation: float = 0.15  # luminance correlation of the counterpart pairs (the same scene)
 
@@ -227,8 +233,7 @@ class LoopSettings:
     min_submap_gap: int = 2  # never match against the immediate predecessor
     # PnP inliers a gap link (successive submaps without a shared keyframe) needs from the feature
     # bridge before pose continuity is used instead; below the loop bridges' 30 because the submaps
-    # are neighbours in time (fr1/rpy submaps 1 and 3, 28 inliers: continuity was 27 deg off the
-    # ground-truth relative rotation, the bridge 3.7 deg)
+    # are neighbours in time (docs/experiments.md)
     gap_min_inliers: int = 20
 
     def validate(self) -> None:
@@ -241,7 +246,7 @@ class LoopSettings:
 class PoseGraphSettings:
     prior_weight: float = 1e6  # strong prior on the first node
     loop_huber: float = 0.1  # robust loss scale on loop edges (on the weighted 7-vector residual)
-    loop_loss: str = "huber"  # huber | cauchy
+    loop_loss: LoopLoss = "huber"
     max_iterations: int = 100  # Ceres iterations per re-linearisation
     outer_iterations: int = 10  # re-linearisations (fold increments into the nodes, solve again)
     translation_weight: float = 1.0  # information of the residual's translation part (submap units^-2)
@@ -249,7 +254,7 @@ class PoseGraphSettings:
     scale_weight: float = 1.0  # ... log-scale part
 
     def validate(self) -> None:
-        _check(self.loop_loss in ("huber", "cauchy"), "pose_graph.loop_loss must be huber or cauchy")
+        _check_choice(self.loop_loss, LoopLoss, "pose_graph.loop_loss")
         _check(self.prior_weight > 0 and self.loop_huber > 0, "pose_graph weights must be > 0")
         _check(self.outer_iterations >= 1, "pose_graph.outer_iterations must be >= 1")
 
@@ -258,36 +263,32 @@ class PoseGraphSettings:
 class GlobalBASettings:
     """Global keyframe bundle adjustment after the pose graph (not in the paper): SIFT tracks
     across all keyframes, with the shared focal length and distortion, re-anchor the rigid
-    submaps. Opt-in for its time: on fr1/rpy (one H200) it cut the ATE from 0.035 to 0.027 m and
-    took the run from 74 to 225 s (README, known limits)."""
+    submaps. Opt-in for its time: it takes minutes on a long sequence (docs/benchmarks.md)."""
 
     enabled: bool = False  # opt-in (--set global_ba.enabled=true)
     neighbours: int = 10  # match each keyframe with this many following keyframes
-    # ... and with up to this many later ones that see the same scene (revisits; fr1/rpy's submaps:
-    # all-frame ATE 2.31 cm without, 2.03 cm with 10, 2.00 cm with 20)
+    # ... and with up to this many later ones that see the same scene (revisits; docs/experiments.md)
     covisible_pairs: int = 20
     covisible_overlap: float = 0.5  # ... each seeing at least this share of the other's view
     max_features: int = 4096  # SIFT features per keyframe (at the input resolution)
     rounds: int = 3  # bundle adjustment rounds (each: adjust, filter, re-triangulate, adjust, filter)
     loss_scale: float = 1.0  # soft-L1 loss scale (px)
-    # Ceres iterations per adjustment (fr1/rpy, calibration refined in FULL_OPENCV: 2 rounds of 40
-    # gave keyframe ATE 2.53 cm in 82 s of adjustment against 2.50 cm in 193 s, but failed the test
-    # on the synthetic orbit's drift)
+    # Ceres iterations per adjustment (fewer rounds of fewer iterations failed the synthetic
+    # drift test: docs/experiments.md)
     max_iterations: int = 100
     function_tolerance: float = 0.0  # ... stop earlier at this relative cost change (0: COLMAP's default, never)
     filter_max_reprojection_error: float = 4.0  # drop observations beyond this after each adjustment (px)
     filter_min_tri_angle: float = 1.5  # ... and points seen under a smaller triangulation angle (deg)
     initial_tolerance: float = 3.0  # first triangulation: COLMAP's track thresholds times this
     # seeded RANSAC, single-threaded adjustment: far less run-to-run spread than threaded Ceres, but
-    # not bitwise repeatable on every run (fr1/rpy, same submaps: 17445 points twice, then 17756; README)
+    # not bitwise repeatable on every run (docs/experiments.md)
     deterministic: bool = True
     min_keyframes: int = 8  # run only with at least this many keyframes
     min_registered: float = 0.5  # keep the result only if this share of keyframes was adjusted
     max_reprojection_error: float = 2.0  # ... and the final mean reprojection error is at most this (px)
     # refine the shared focal length and distortion (COLMAP OPENCV: k1, k2, p1, p2; the run's k3 is
-    # refit away, the principal point stays) with the keyframe poses: on full fr1/rpy's submaps
-    # keyframe ATE 3.16 -> 2.53 cm with it, 3.07 cm without; on its first 300 frames 3.60 -> 3.45 cm
-    # with it, 3.30 cm without (README)
+    # refit away, the principal point stays) with the keyframe poses (better on a full sequence:
+    # docs/experiments.md)
     refine_calibration: bool = True
     # keep every pose on its submap's re-anchored transform; off, the keyframes take their
     # adjusted poses and the other frames follow them (tracking.follow_keyframes); the Gaussians
@@ -296,8 +297,7 @@ class GlobalBASettings:
     # register the keyframes that no submap holds (a failed window's, dropped ones) into the
     # adjustment by absolute pose, so they are posed by the tracks and the frames near them follow
     # them (tracking.follow_keyframes); off, those frames follow the adjusted keyframes on either
-    # side. Opt-in: a synthetic failed window's all-frame ATE 0.0225 -> 0.0146 m with it, but on
-    # fr1/rpy (26 of 32 registered, motion-blurred) 0.0204 -> 0.0234 m (README, known limits)
+    # side. Opt-in: better on a synthetic failed window, worse on real motion blur (docs/experiments.md)
     register_unheld_keyframes: bool = False
 
     def validate(self) -> None:
@@ -318,27 +318,26 @@ class TrackingSettings:
     lr_pose: float = 4e-3  # Adam step on the rotation (rad)
     lr_translation: float = 3e-3  # Adam step on the translation, as a fraction of the median rendered depth
     pyramid_levels: int = 1  # coarse-to-fine: iterations split over this many resolutions (factor 2; 1: full resolution only)
-    optimizer: str = "adam"  # adam (iterations = steps) | lbfgs (iterations = function evaluations)
+    optimizer: TrackingOptimizer = "adam"  # adam: iterations = steps; lbfgs: iterations = function evaluations
     lr_final_factor: float = 0.1  # learning rates decay exponentially to this fraction
     batch_size: int = 16  # frames per render call
     optimize_exposure: bool = True  # per-frame affine exposure (a, b), initialised from the previous keyframe
     lr_exposure: float = 1e-2
     min_alpha: float = 0.5  # photometric loss only where the submap covers the pixel
     black_threshold: float = 0.02  # pixels darker than this in every channel are border, not image
-    render_backend: str = "auto"  # rasterizer: auto (gsplat on CUDA, torch on CPU) | gsplat | torch | torch-ops
+    render_backend: RenderBackend = "auto"  # rasterizer; auto: gsplat on CUDA, torch on CPU
 
     def validate(self) -> None:
         _check(self.iterations >= 0, "tracking.iterations must be >= 0")
-        _check(self.render_backend in ("auto", "gsplat", "torch", "torch-ops"),
-               "tracking.render_backend must be auto, gsplat, torch or torch-ops")
+        _check_choice(self.render_backend, RenderBackend, "tracking.render_backend")
         _check(self.batch_size >= 1, "tracking.batch_size must be >= 1")
         _check(0 < self.lr_final_factor <= 1, "tracking.lr_final_factor must be in (0, 1]")
-        _check(self.optimizer in ("adam", "lbfgs"), "tracking.optimizer must be adam or lbfgs")
+        _check_choice(self.optimizer, TrackingOptimizer, "tracking.optimizer")
 
 
 @dataclass
 class ExportSettings:
-    camera_model: str = "OPENCV"  # OPENCV (k3 held at 0) or FULL_OPENCV (keeps k3)
+    camera_model: ExportCameraModel = "OPENCV"  # OPENCV (k3 held at 0) or FULL_OPENCV (keeps k3)
     text: bool = False  # also write the COLMAP model as text
     copy_images: bool = False  # copy frames into OUT/images instead of linking
     per_submap_cameras: bool = False  # one COLMAP camera per submap instead of one shared
@@ -347,16 +346,15 @@ class ExportSettings:
     min_point_opacity: float = 0.5
 
     def validate(self) -> None:
-        _check(self.camera_model in ("OPENCV", "FULL_OPENCV"),
-               f"export.camera_model must be OPENCV or FULL_OPENCV, got {self.camera_model!r}")
+        _check_choice(self.camera_model, ExportCameraModel, "export.camera_model")
 
 
 @dataclass
 class Settings:
     """All settings of a run. Field defaults are the paper's; runs start from a preset (PRESETS)."""
 
-    preset: str = "default"
-    device: str = "auto"  # auto | cpu | cuda
+    preset: PresetName = "default"
+    device: str = "auto"  # a DeviceName, or "cuda:K"
     seed: int = 0
     input: InputSettings = field(default_factory=InputSettings)
     keyframes: KeyframeSettings = field(default_factory=KeyframeSettings)
@@ -374,8 +372,8 @@ class Settings:
         self.validate()
 
     def validate(self) -> None:
-        _check(self.device in ("auto", "cpu", "cuda") or self.device.startswith("cuda:"),
-               f"device must be auto, cpu or cuda, got {self.device!r}")
+        _check(self.device in get_args(DeviceName) or self.device.startswith("cuda:"),
+               f"device must be {_either(DeviceName)}, got {self.device!r}")
         for f in fields(self):
             v = getattr(self, f.name)
             if is_dataclass(v) and hasattr(v, "validate"):
@@ -383,7 +381,7 @@ class Settings:
 
     # -- construction ---------------------------------------------------------
     @classmethod
-    def from_preset(cls, name: str = "default") -> "Settings":
+    def from_preset(cls, name: PresetName = "default") -> "Settings":
         if name not in PRESETS:
             raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
         s = cls()
@@ -425,31 +423,58 @@ class Settings:
         return yaml.safe_dump(self.to_dict(), sort_keys=False)
 
 
-# The default preset departs from the paper's BA and tracking budgets and working size: on
-# fr1/rpy (723 frames, COLMAP frontend, one H200, same code) the paper's values (8 views per
-# BA iteration) gave ATE 0.062 m in 290 s, these 0.037 m in 162 s (the 640 px working size cost
-# most of it: 0.062 m with these budgets at 640 px; 0.041 m with the paper's at 320 px).
-# On the 2-core CPU the same values run fr3_office_17 in 68 s.
+# The default preset departs from the paper's BA and tracking budgets and working size: faster
+# and more accurate on real data (docs/experiments.md).
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {
         "input": {"max_size": 320},
         "ba": {"iterations": 160, "views_per_iter": 4, "init_stride": 4, "densify_from": 40,
                "densify_until": 120, "densify_every": 40},
-        # the non-keyframes of a submap (about 40 on fr1/rpy) in one render call: at 320 px a GPU
-        # tracking iteration costs about the same for 8 or 64 frames (the CPU settings keep 8)
+        # the non-keyframes of a submap in one render call: a GPU tracking iteration at 320 px costs
+        # about the same for 8 or 64 frames (the CPU settings keep 8)
         "tracking": {"iterations": 30, "batch_size": 64},
     },
     "paper": {},  # the paper's hyper-parameters (the dataclass defaults): 640 px, 550 BA iterations
 }
 # ``accurate``: the default preset plus the global keyframe BA (not in the paper), Ceres on every
 # core, and the non-keyframes interpolated between the adjusted keyframes instead of tracked
-# against the rigid submaps, which the adjusted keyframes have left: on fr1/rpy's keyframes
-# of four runs (CPU and H100) interpolation gave ATE 0.0191-0.0197 m where tracking gave
-# 0.0200-0.0206 m, and the 2-core CPU skips 9.6 min of tracking (without the global BA, tracking
-# helps: 0.0345 against 0.0351 m on an H100; README, known limits)
+# against the rigid submaps, which the adjusted keyframes have left (docs/experiments.md)
 PRESETS["accurate"] = {**PRESETS["default"],
                        "global_ba": {"enabled": True, "deterministic": False},
                        "tracking": {**PRESETS["default"]["tracking"], "enabled": False}}
+
+
+# CPU-appropriate settings applied when the run is on the CPU (--device cpu, or --device auto
+# on a machine without a GPU), for every key the user did not set explicitly (a preset's
+# values are not the user's: --preset paper on a CPU still runs CPU-sized). They are the
+# default preset's budgets, sized for the 2-core CPU first (docs/benchmarks.md), with the
+# CPU's tracking batch (the CPU renders frame after frame: a bigger batch saves it nothing).
+CPU_AUTO = {**PRESETS["default"], "tracking": {**PRESETS["default"]["tracking"], "batch_size": 8}}
+
+
+def adapt_settings_for_cpu(settings: Settings, user_keys: set[tuple[str, str]]) -> Settings:
+    """``settings`` with :data:`CPU_AUTO` applied to every ``(section, key)`` not in ``user_keys``."""
+    ov: dict[str, dict] = {}
+    for section, values in CPU_AUTO.items():
+        for k, v in values.items():
+            if (section, k) not in user_keys:
+                ov.setdefault(section, {})[k] = v
+    if not ov:
+        return settings
+    log.info("running on the CPU: using CPU settings %s (override any with --set or --config)",
+             ", ".join(f"{s}.{k}={v}" for s, d in ov.items() for k, v in d.items()))
+    return settings.merged(ov)
+
+
+def settings_for_device(settings: Settings, device_type: str,
+                        user_keys: Optional[set[tuple[str, str]]] = None) -> Settings:
+    """The settings a run on ``device_type`` ("cpu", "cuda") uses: on the CPU, with
+    ``settings.device == "auto"`` or for a CLI run (``user_keys`` given: the keys the user set),
+    :func:`adapt_settings_for_cpu`; otherwise ``settings`` unchanged (library callers who pass
+    explicit settings with device "cpu" and no ``user_keys`` get exactly those)."""
+    if device_type == "cpu" and (settings.device == "auto" or user_keys is not None):
+        return adapt_settings_for_cpu(settings, user_keys or set())
+    return settings
 
 
 def parse_set_items(items, default_section: Optional[str] = None) -> dict[str, dict[str, Any]]:
@@ -478,6 +503,17 @@ def parse_set_items(items, default_section: Optional[str] = None) -> dict[str, d
 def _check(cond: bool, msg: str) -> None:
     if not cond:
         raise ConfigError(msg)
+
+
+def _either(choices) -> str:
+    """``"a, b or c"`` for a Literal."""
+    names = list(get_args(choices))
+    return ", ".join(names[:-1]) + " or " + names[-1] if len(names) > 1 else names[0]
+
+
+def _check_choice(value: str, choices, name: str, shown=None) -> None:
+    """ConfigError unless ``value`` is one of the Literal ``choices`` (``shown``: those the message names)."""
+    _check(value in get_args(choices), f"{name} must be {_either(shown or choices)}, got {value!r}")
 
 
 def _to_plain(v):

@@ -17,23 +17,25 @@ the submap covers (alpha > ``min_alpha``) that are not near-black border. Frames
 submap are optimised ``batch_size`` at a time in one render call. A frame whose loss ends
 above its initial loss keeps the interpolated pose. Keyframes keep their BA poses.
 With ``TrackingSettings.enabled`` off (``--preset accurate``: the global BA has moved the
-keyframes away from the rigid submaps, and on fr1/rpy interpolating between them was the more
-accurate) every non-keyframe keeps its interpolated pose.
+keyframes away from the rigid submaps, and interpolating between them was the more accurate:
+docs/experiments.md) every non-keyframe keeps its interpolated pose.
 """
 
 from __future__ import annotations
 
 import logging
 import time
+from bisect import bisect_left
 from typing import Callable, Mapping, Optional, Sequence
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation, Slerp
 
 from .background import TimedWorker
 from .camera import Camera
 from .config import TrackingSettings
-from .geometry import Sim3, se3_inverse
+from .geometry import Sim3, se3_exp, se3_inverse
 from .types import Frame, Gaussians, SubmapResult
 
 log = logging.getLogger(__name__)
@@ -62,8 +64,8 @@ def submap_for_frame(frame_index: int, submaps: Sequence[SubmapResult]) -> int:
 
     Exception, for frames in a gap (a failed window leaves successive submaps without a shared
     keyframe): a frame after that submap's last keyframe goes to the next submap when the next
-    one's first keyframe is nearer in frames. The earlier submap does not cover them: on fr1/rpy
-    frames 82-135 (window 2 failed) all stayed near keyframe 81's pose, a 27 deg jump at 136.
+    one's first keyframe is nearer in frames. The earlier submap does not cover them: they
+    stayed near its last keyframe's pose (docs/experiments.md).
     """
     best = 0
     best_first = None
@@ -85,8 +87,6 @@ def interpolate_pose(T_a: np.ndarray, T_b: np.ndarray, alpha: float) -> np.ndarr
     """cam_from_world between two poses: SLERP on the rotation, linear on the camera centre.
 
     ``alpha`` = 0 gives T_a, 1 gives T_b (values outside [0, 1] extrapolate linearly)."""
-    from scipy.spatial.transform import Rotation, Slerp
-
     Ra, Rb = T_a[:3, :3], T_b[:3, :3]
     ca, cb = -Ra.T @ T_a[:3, 3], -Rb.T @ T_b[:3, 3]
     a = float(np.clip(alpha, 0.0, 1.0))
@@ -122,7 +122,6 @@ def refine_poses(gaussians: Gaussians, camera: Camera, images: torch.Tensor, cam
     """
     import torch.nn.functional as F
 
-    from .geometry import se3_exp
     from .render import render
 
     dev = gaussians.means.device
@@ -475,8 +474,6 @@ def _gap_init(frame: Frame, kf_sorted: Sequence[int], kf_world: Mapping[int, np.
     keyframes on both sides in the sequence (a failed window's frames): the world poses of those
     two keyframes (``kf_sorted``: their indices, sorted), interpolated, brought into the
     submap. None when one side has none."""
-    from bisect import bisect_left
-
     j = bisect_left(kf_sorted, frame.index)
     if j == 0 or j == len(kf_sorted):
         return None

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from .camera import Camera
+from .geometry import quat_wxyz_to_rotmat, rotmat_to_quat_wxyz
 
 
 @dataclass(frozen=True)
@@ -87,16 +88,12 @@ class Gaussians:
 
     def covariances(self) -> torch.Tensor:
         """[N, 3, 3] world covariances R S^2 R^T."""
-        from .geometry import quat_wxyz_to_rotmat
-
         R = quat_wxyz_to_rotmat(self.quats)
         s2 = torch.exp(2 * self.log_scales)
         return R @ (s2[..., None] * R.transpose(-1, -2))
 
     def transformed(self, s: float, R: np.ndarray, t: np.ndarray) -> "Gaussians":
         """Apply x -> s R x + t: means move, rotations compose, log-scales add log s."""
-        from .geometry import quat_wxyz_to_rotmat, rotmat_to_quat_wxyz
-
         Rt = torch.as_tensor(R, dtype=self.means.dtype, device=self.means.device)
         tt = torch.as_tensor(t, dtype=self.means.dtype, device=self.means.device)
         means = s * self.means @ Rt.T + tt

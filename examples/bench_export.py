@@ -4,7 +4,7 @@ Rebuilds what the pipeline hands to ``export_run`` from the run folder RUN:
 
 * frames: the project's frame source on the run's input (``run.json``) with the run's
   ``config.yaml`` input settings;
-* submaps: ``RUN/submaps/NNN``, as the pipeline holds them (``distributed.StoredSubmap``:
+* submaps: ``RUN/submaps/NNN``, as the pipeline holds them (``mapping.store.StoredSubmap``:
   Gaussians and depth read back from the folder when used, through its small cache);
 * ``cam_from_world`` of every frame: ``RUN/sparse/0`` (image id = frame position + 1);
 * ``world_from_submap``: ``RUN/summary.json`` (``alignment.world_from_submap``, since 887838b);
@@ -53,7 +53,7 @@ def load_inputs(run: Path) -> dict:
     """export_run's keyword arguments (less ``out_dir``) rebuilt from the run folder ``run``."""
     import pycolmap
 
-    from colmap_vggtgs import distributed
+    from colmap_vggtgs.mapping import store
     from colmap_vggtgs.config import Settings
     from colmap_vggtgs.geometry import Sim3
     from colmap_vggtgs.io import read_frames
@@ -66,7 +66,7 @@ def load_inputs(run: Path) -> dict:
     source = read_frames(input_path, settings.input)
     frames = source.frames
     folders = [p for p in sorted((run / "submaps").iterdir()) if (p / "result.json").exists()]
-    cache = distributed.SubmapCache()
+    cache = store.SubmapCache()
     submaps = [cache.stored(load_submap(p), p) for p in folders]
 
     rec = pycolmap.Reconstruction(str(run / "sparse" / "0"))
@@ -194,7 +194,7 @@ def main(argv=None) -> int:
 
     import torch
 
-    from colmap_vggtgs import distributed
+    from colmap_vggtgs.mapping import store
     from colmap_vggtgs.export import export_run
 
     t0 = time.perf_counter()
@@ -206,7 +206,7 @@ def main(argv=None) -> int:
         if args.out.exists():
             shutil.rmtree(args.out)
         args.out.mkdir(parents=True)
-        cache = distributed.SubmapCache()  # every run reads the submaps from disk, as after tracking
+        cache = store.SubmapCache()  # every run reads the submaps from disk, as after tracking
         inputs["submaps"] = [cache.stored(s, s.folder) for s in inputs["submaps"]]
         times: dict = {}
         with timed_writers(times):

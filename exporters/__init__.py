@@ -22,6 +22,7 @@ load inside the functions.
 """
 
 from colmap_vggtgs.io.atomic import atomic_write_bytes, atomic_write_json, atomic_write_text, staging
+
 from .calibration import calibration_dict, read_exported_camera, write_calibration
 from .colmap_model import ColmapModelInfo, read_colmap_model, write_colmap_model
 from .images import link_images

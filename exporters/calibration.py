@@ -23,8 +23,8 @@ from pathlib import Path
 from typing import Any, Optional, Sequence
 
 from colmap_vggtgs.camera import Camera
-
 from colmap_vggtgs.io.atomic import atomic_write_json
+
 from .colmap_model import export_cameras
 
 

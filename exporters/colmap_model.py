@@ -33,19 +33,20 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from colmap_vggtgs.camera import Camera
 from colmap_vggtgs.config import ExportSettings
 from colmap_vggtgs.errors import ExportError
-from colmap_vggtgs.types import Frame, Gaussians
-
 from colmap_vggtgs.io.atomic import staging
+from colmap_vggtgs.types import Frame, Gaussians
 
 log = logging.getLogger(__name__)
 
@@ -159,7 +160,7 @@ def project_frame(points_world: np.ndarray, cam_from_world: np.ndarray, camera: 
     monotonic field of view and inside the image, their ``uv`` [M, 2] pixels (OpenCV convention,
     distorted) and camera z-depth ``z`` [M]. ``bounds`` (from ``_undistorted_bounds``) pre-culls
     points clearly outside the image before the exact projection (the export projects every
-    candidate into every keyframe: on full fr1/rpy 95k points x 253 frames); ``max_radius2`` is
+    candidate into every keyframe: some 10^5 points x 10^2 frames); ``max_radius2`` is
     ``camera.max_radius2()``, passed in to pay its polynomial roots once per camera.
 
     :meth:`Camera.project` (through :meth:`Camera.project_normalized`, the same bits) on columns:
@@ -216,8 +217,6 @@ def _remove_outliers(points: np.ndarray, nb_neighbors: int, std_ratio: float) ->
     """
     if len(points) <= nb_neighbors + 1:
         return np.arange(len(points))
-    from scipy.spatial import cKDTree
-
     dist, _ = cKDTree(points).query(points, k=nb_neighbors, workers=-1)  # same result on every core
     avg = dist.mean(1)
     thr = avg.mean() + std_ratio * avg.std(ddof=1)
@@ -462,7 +461,7 @@ def write_colmap_model(
         obs_image.append(np.full(len(local), i + 1, dtype=np.int64))
         obs_key.append(np.arange(len(local), dtype=np.int64))
     # Tracks grouped by point with NumPy (a stable sort keeps each track in image order); the
-    # per-observation Python work left is one add_element with plain ints (3.4M on fr1/rpy).
+    # per-observation Python work left is one add_element with plain ints (millions of them).
     if obs_point:
         pt = np.concatenate(obs_point)
         order = np.argsort(pt, kind="stable")
@@ -509,8 +508,6 @@ def verify_model(model_dir: Path, num_images: int, num_points3D: int, final: Opt
     COLMAP's writers do not report a failed write (a full disk leaves truncated files), so every
     model is verified before it is renamed into place. Raises ExportError.
     """
-    import shutil
-
     import pycolmap
 
     where = final or model_dir

@@ -18,9 +18,8 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from colmap_vggtgs.errors import ExportError
-from colmap_vggtgs.types import Frame
-
 from colmap_vggtgs.io.atomic import staging
+from colmap_vggtgs.types import Frame
 
 log = logging.getLogger(__name__)
 

@@ -22,9 +22,8 @@ import numpy as np
 import torch
 
 from colmap_vggtgs.errors import ExportError
-from colmap_vggtgs.types import Gaussians
-
 from colmap_vggtgs.io.atomic import staging
+from colmap_vggtgs.types import Gaussians
 
 
 def _np(t: torch.Tensor) -> np.ndarray:

@@ -60,6 +60,7 @@ from typing import Any, Optional, Sequence
 import numpy as np
 
 from colmap_vggtgs.io.atomic import atomic_write_text
+from colmap_vggtgs.io.tum import read_tum
 
 log = logging.getLogger(__name__)
 
@@ -187,8 +188,6 @@ def _trajectory(summary: dict, out_dir: Path) -> Optional[tuple[np.ndarray, np.n
     p = out_dir / "trajectory.tum"
     if not p.exists():
         return None
-    from colmap_vggtgs.io.tum import read_tum
-
     try:
         _, T = read_tum(p)
         k = out_dir / "keyframes.tum"

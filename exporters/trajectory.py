@@ -15,10 +15,9 @@ from typing import Optional, Sequence
 import numpy as np
 
 from colmap_vggtgs.errors import ExportError
+from colmap_vggtgs.io.atomic import staging
 from colmap_vggtgs.io.tum import write_tum
 from colmap_vggtgs.types import Frame
-
-from colmap_vggtgs.io.atomic import staging
 
 
 def world_from_cam(cam_from_world: np.ndarray) -> np.ndarray:

@@ -14,7 +14,7 @@ Two ways to write it, with the same files as the result:
   :func:`~colmap_vggtgs.exporters.colmap_model.colmap_frames_model`); once ``OUT/sparse/0`` is
   written, the second pass (alongside the first if that still runs) undistorts the full model
   and only one image (COLMAP writes the whole undistorted reconstruction whatever images it is
-  asked for; on fr1/rpy 1.4 s against 10.5 s for all 723 images on the 2-core CPU), and its
+  asked for; one image takes a fraction of the time of all: docs/benchmarks.md), and its
   model replaces the first pass's.
 """
 
@@ -32,7 +32,6 @@ from pathlib import Path
 from typing import Optional
 
 from colmap_vggtgs.errors import ExportError
-
 from colmap_vggtgs.io.atomic import staging
 
 log = logging.getLogger(__name__)

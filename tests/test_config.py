@@ -91,7 +91,7 @@ def test_cpu_settings_fill_only_what_the_user_left_open(tmp_path):
     """On the CPU the pipeline swaps in CPU-sized defaults, but never over a value the user set
     with --set or in a --config file."""
     from colmap_vggtgs.cli.main import _settings_from_args, build_parser
-    from colmap_vggtgs.pipeline import CPU_AUTO, adapt_settings_for_cpu
+    from colmap_vggtgs.config import CPU_AUTO, adapt_settings_for_cpu
 
     cfg = tmp_path / "c.yaml"
     cfg.write_text("ba:\n  iterations: 77\n")
@@ -150,3 +150,30 @@ def test_on_and_off_are_strings_where_a_setting_is_one(tmp_path):
         Settings().merged(parse_set_items(["ba.refine_poses=sometimes"]))
     with pytest.raises(ConfigError, match="must be a string"):
         Settings().merged({"ba": {"refine_poses": 3}})
+
+
+def test_every_mode_is_a_literal_and_the_cli_offers_exactly_its_choices():
+    """The settings' mode strings are Literal types: validation and the CLI's choices come from them."""
+    import dataclasses
+    import typing
+
+    from colmap_vggtgs import config
+    from colmap_vggtgs.cli.main import build_parser
+
+    assert set(typing.get_args(config.PresetName)) == set(config.PRESETS)
+    for section in (config.FrontendSettings, config.BASettings, config.PoseGraphSettings, config.TrackingSettings,
+                    config.ExportSettings):
+        hints = typing.get_type_hints(section)
+        for f in dataclasses.fields(section):
+            if isinstance(f.default, str) and hints[f.name] is not typing.Optional[str]:
+                assert typing.get_origin(hints[f.name]) is typing.Literal, f"{section.__name__}.{f.name}"
+                assert f.default in typing.get_args(hints[f.name])
+                with pytest.raises(ConfigError, match="must be"):
+                    section(**{f.name: "no-such-mode"}).validate()
+    reconstruct = next(a for a in build_parser()._subparsers._group_actions[0].choices.values()
+                       if a.prog.endswith("reconstruct"))
+    choices = {a.dest: tuple(a.choices) for a in reconstruct._actions if a.choices}
+    assert choices["preset"] == typing.get_args(config.PresetName)
+    assert choices["device"] == typing.get_args(config.DeviceName)
+    assert choices["frontend"] == typing.get_args(config.UserFrontendKind)
+    assert choices["camera_model"] == typing.get_args(config.ExportCameraModel)

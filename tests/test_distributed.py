@@ -122,7 +122,7 @@ def _marking_task(marker_dir: Path, crash_window: int = -1, crashes: int = 0):
         import uuid
         from pathlib import Path
 
-        from colmap_vggtgs.distributed import run_ba_job  # in the worker: the real one
+        from colmap_vggtgs.runtime.jobs import run_ba_job  # in the worker: the real one
 
         d = Path(marker_dir)
         (d / f"ran-{job.index:03d}-{uuid.uuid4().hex[:8]}").touch()
@@ -138,7 +138,7 @@ def _dying_job(job, progress=None):
     """A BA job whose process dies on window 2 (module level: a local worker imports it)."""
     import os
 
-    from colmap_vggtgs.distributed import run_ba_job  # the real one (the driver's is patched)
+    from colmap_vggtgs.runtime.jobs import run_ba_job  # the real one (the driver's is patched)
 
     if job.index == 2:
         os._exit(1)
@@ -191,12 +191,12 @@ def test_a_dead_local_worker_stops_the_run_with_finished_submaps_kept(sequence, 
                                                                       monkeypatch):
     """A worker process killed mid-job (as the out-of-memory killer would) ends the run with one
     clear error; the submaps that finished stay on disk and --resume completes the same model."""
-    from colmap_vggtgs import distributed
     from colmap_vggtgs.errors import ColmapVggtgsError
+    from colmap_vggtgs.runtime import jobs
 
     out = tmp_path / "out"
     settings = _settings().merged({"ba": {"processes": 2}})
-    monkeypatch.setattr(distributed, "run_ba_job", _dying_job)  # pickled by reference: the workers see it
+    monkeypatch.setattr(jobs, "run_ba_job", _dying_job)  # pickled by reference: the workers see it
     with pytest.raises(ColmapVggtgsError, match="worker process died.*--resume"):
         _reconstruct(sequence, out, settings)
     assert not (out / "COMPLETE").exists()
@@ -214,7 +214,8 @@ def test_aborting_local_workers_stops_running_jobs_at_once():
     import time
 
     from colmap_vggtgs.config import BASettings
-    from colmap_vggtgs.distributed import BAJob, LocalProcessExecutor
+    from colmap_vggtgs.runtime.executors import LocalProcessExecutor
+    from colmap_vggtgs.runtime.jobs import BAJob
 
     ex = LocalProcessExecutor(2, "cpu")
     for wi in range(3):
@@ -253,14 +254,14 @@ def test_worker_deaths_are_retried_and_finished_submaps_are_not_recomputed_on_re
         sequence, reference, ray_cluster, tmp_path, monkeypatch):
     """A window whose worker always dies stops the run after the retries, with the submaps that
     finished saved; the resumed run loads them, and a worker that dies once is retried."""
-    from colmap_vggtgs import distributed
     from colmap_vggtgs.errors import ColmapVggtgsError
+    from colmap_vggtgs.runtime import executors, jobs
 
-    monkeypatch.setattr(distributed, "MAX_RETRIES", 1)
+    monkeypatch.setattr(executors, "MAX_RETRIES", 1)
     first, second = tmp_path / "first", tmp_path / "second"
     first.mkdir()
     second.mkdir()
-    monkeypatch.setattr(distributed, "run_ba_job", _marking_task(first, crash_window=2, crashes=99))
+    monkeypatch.setattr(jobs, "run_ba_job", _marking_task(first, crash_window=2, crashes=99))
     out = tmp_path / "out"
     with pytest.raises(ColmapVggtgsError, match="failed 2 times.*--resume"):
         _reconstruct(sequence, out, workers=2)
@@ -269,7 +270,7 @@ def test_worker_deaths_are_retried_and_finished_submaps_are_not_recomputed_on_re
     assert {"000", "001"} <= set(saved) and "002" not in saved
     stamps = {n: (out / "submaps" / n / "state.safetensors").stat().st_mtime_ns for n in saved}
 
-    monkeypatch.setattr(distributed, "run_ba_job", _marking_task(second, crash_window=2, crashes=1))
+    monkeypatch.setattr(jobs, "run_ba_job", _marking_task(second, crash_window=2, crashes=1))
     _reconstruct(sequence, out, workers=2, resume=True)
     assert (out / "COMPLETE").exists()
     assert _calls(second, "crash") == [2]
@@ -283,7 +284,7 @@ def test_worker_deaths_are_retried_and_finished_submaps_are_not_recomputed_on_re
 
 
 def test_missing_ray_is_one_clear_error(sequence, tmp_path, monkeypatch):
-    from colmap_vggtgs.distributed import make_executor
+    from colmap_vggtgs.runtime.executors import make_executor
     from colmap_vggtgs.errors import InputError
 
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
@@ -299,7 +300,7 @@ def test_missing_ray_is_one_clear_error(sequence, tmp_path, monkeypatch):
 
 
 def test_ray_init_arguments():
-    from colmap_vggtgs.distributed import ray_init_kwargs
+    from colmap_vggtgs.runtime.executors import ray_init_kwargs
 
     local = ray_init_kwargs(3, None, gpus=0)
     assert local["num_cpus"] == 3 and "num_gpus" not in local and local["include_dashboard"] is False
@@ -309,7 +310,7 @@ def test_ray_init_arguments():
 
 
 def test_stored_submaps_read_their_maps_back_through_a_small_cache(reference):
-    from colmap_vggtgs.distributed import StoredSubmap, SubmapCache
+    from colmap_vggtgs.mapping.store import StoredSubmap, SubmapCache
     from colmap_vggtgs.mapping.store import load_submap
     from colmap_vggtgs.types import SubmapResult
 
@@ -335,7 +336,7 @@ def test_stored_submaps_read_their_maps_back_through_a_small_cache(reference):
 def test_job_seeding_is_per_window_and_leaves_the_driver_generators_alone():
     import torch
 
-    from colmap_vggtgs.distributed import _seeded, job_seed
+    from colmap_vggtgs.runtime.jobs import job_seed, seeded as _seeded
 
     assert job_seed(0, 1) == job_seed(0, 1) != job_seed(0, 2)
     before = (np.random.get_state()[1].copy(), torch.get_rng_state().clone())

@@ -16,6 +16,7 @@ import pytest
 RUNNER = Path(__file__).with_name("_pipeline_runner.py")
 sys.path.insert(0, str(RUNNER.parent))
 import _pipeline_runner as runner  # noqa: E402
+from colmap_vggtgs.frontend import Frontend  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -144,7 +145,7 @@ def test_kill_after_first_submap_then_resume_matches(full_run, sequence_folder, 
 
 def test_out_of_memory_is_retried_with_smaller_chunks(caplog):
     from colmap_vggtgs.config import BASettings
-    from colmap_vggtgs.pipeline import _retry_on_oom, _shrink_ba
+    from colmap_vggtgs.runtime.oom import retry_on_oom as _retry_on_oom, shrink_ba as _shrink_ba
 
     holder = [BASettings(views_per_iter=0)]
     seen = []
@@ -168,10 +169,10 @@ def test_loop_bridges_reuse_the_frontend_the_run_was_given(monkeypatch, tmp_path
     Regression: the bridges rebuilt the frontend from settings, which has no weights to
     resolve, and the run stopped at the first loop candidate with a WeightsError.
     """
-    import colmap_vggtgs.align.sequence as globalmap
+    import colmap_vggtgs.pipeline as globalmap  # where align_submaps looks align_sequence up
     from colmap_vggtgs.config import Settings
     from colmap_vggtgs.errors import WeightsError
-    from colmap_vggtgs.pipeline import _align_submaps
+    from colmap_vggtgs.pipeline import align_submaps as _align_submaps
 
     monkeypatch.delenv("COLMAP_VGGTGS_VGGT_WEIGHTS", raising=False)
     for var in ("HF_HUB_CACHE", "HUGGINGFACE_HUB_CACHE", "HF_HOME"):
@@ -205,7 +206,7 @@ def test_failed_window_is_reported_and_the_run_goes_on(sequence_folder, tmp_path
     gt = GroundTruthFrontend(seq, runner.PERTURB)
     calls = []
 
-    class FailSecondWindow:
+    class FailSecondWindow(Frontend):
         name = "synthetic"
 
         def infer(self, frames, imgs):
@@ -234,12 +235,13 @@ def _small_windows():
                                      "tracking": {"iterations": 2}})
 
 
-class _ThreadedFrontend:
-    """A frontend with ``submit`` (priors computed ahead on ``workers`` threads, as the COLMAP
+class _ThreadedFrontend(Frontend):
+    """A concurrent frontend (priors computed ahead on ``workers`` threads, as the COLMAP
     frontend does) that gives ``gt``'s priors; ``on_submit()`` runs at each submission and
     ``before_prior(k)`` on the pool thread before the k-th submitted window's prior."""
 
     name = "synthetic"
+    concurrent = True
 
     def __init__(self, gt, workers: int, on_submit=None, before_prior=None) -> None:
         from concurrent.futures import ThreadPoolExecutor
@@ -264,6 +266,10 @@ class _ThreadedFrontend:
 
         return self.pool.submit(prior)
 
+    @property
+    def capacity(self) -> int:
+        return self.workers
+
     def close(self) -> None:
         self.pool.shutdown(wait=True)
 
@@ -275,9 +281,9 @@ def test_a_late_prior_holds_up_only_its_own_window(sequence_folder, tmp_path, mo
     window. The model is the one of priors taken in window order (frame for frame, bit for bit)."""
     import threading
 
-    from colmap_vggtgs import distributed
     from colmap_vggtgs.frontend.synthetic import GroundTruthFrontend
     from colmap_vggtgs.pipeline import reconstruct
+    from colmap_vggtgs.runtime import jobs as distributed
 
     seq, images = sequence_folder
     gt = GroundTruthFrontend(seq, runner.PERTURB)
@@ -333,7 +339,7 @@ def test_the_first_windows_start_while_keyframes_are_still_selected(sequence_fol
             if n == 4:  # window 0 (2 + 1 keyframes, tail 1) is final now; hold until it is submitted
                 held.append(first_submitted.wait(timeout=10))
 
-    monkeypatch.setattr(keyframes_module, "iter_keyframes", held_selection)
+    monkeypatch.setattr(pipeline, "iter_keyframes", held_selection)  # where the pipeline looks it up
 
     streamed, after = tmp_path / "streamed", tmp_path / "after"
     pipeline.reconstruct(images, streamed, cheap, progress=False, frontend=_ThreadedFrontend(gt, 2, on_submit=first_submitted.set))
@@ -343,8 +349,8 @@ def test_the_first_windows_start_while_keyframes_are_still_selected(sequence_fol
     assert json.loads((streamed / "run.json").read_text())["num_windows"] == len(kf_state["windows"])
 
     first_submitted.clear()
-    real_select = pipeline._select_keyframes
-    monkeypatch.setattr(pipeline, "_select_keyframes", lambda *a, stream: real_select(*a, stream=False))
+    real_select = pipeline.select_keyframes
+    monkeypatch.setattr(pipeline, "select_keyframes", lambda *a, stream: real_select(*a, stream=False))
     pipeline.reconstruct(images, after, cheap, progress=False, frontend=_ThreadedFrontend(gt, 2, on_submit=first_submitted.set))
     assert held == [True, False]  # this run selected every keyframe first (held 10 s)
     assert json.loads((after / "keyframes.json").read_text()) == kf_state
@@ -396,7 +402,7 @@ def test_global_ba_end_to_end_with_a_failed_window(tmp_path):
     images = seq.write(tmp_path / "images")
     gt = GroundTruthFrontend(seq, runner.PERTURB)
 
-    class FailSecondWindow:
+    class FailSecondWindow(Frontend):
         name = "synthetic"
 
         def __init__(self):

@@ -7,26 +7,25 @@ Feature tracks see every keyframe that observes a scene point, across submaps. T
 SIFT features on the keyframes (pycolmap, at the input resolution), matches each keyframe with its
 next ``neighbours`` keyframes and with up to ``covisible_pairs`` later ones whose views overlap
 its own under the pose graph's poses (:func:`keyframe_pairs`: the revisits that tie far parts of
-the chain; fr1/rpy's all-frame ATE 2.31 -> 2.00 cm with 20 of them), triangulates the matches with
+the chain), triangulates the matches with
 the pose-graph poses and the run's calibration, and bundle-adjusts the keyframe poses and points
 (with ``refine_calibration`` the shared focal length and OPENCV distortion k1, k2, p1, p2 too, the
 principal point held; a robust loss; COLMAP's filtering and re-triangulation between rounds). With
-``register_unheld_keyframes`` (opt-in: worse on fr1/rpy, README) the keyframes that no submap
+``register_unheld_keyframes`` (opt-in: worse on real data, docs/experiments.md) the keyframes that no submap
 holds (a failed window's) are matched with their neighbours in the sequence, registered into the
 adjusted model by absolute pose after each round's first adjustment and then adjusted with the
 others, so they are posed by the tracks instead of following the window's ends. The Gaussian BA's
 calibration is a consensus of per-submap estimates; refined over every keyframe at once it lets
-the tracks bend the chain less (full fr1/rpy: keyframe ATE 3.16 -> 2.53 cm, against 3.07 cm with
-the calibration held). The refined camera is reported, not exported (the submaps keep their own):
-on fr1/rpy it lies further from the factory camera than the run's (focal 538/544 px against
-528/520 px; factory 517/517 px).
+the tracks bend the chain less. The refined camera is reported, not exported (the submaps keep
+their own): on real data it lay further from the factory camera than the run's
+(docs/experiments.md).
 
 Each submap's Gaussians, local poses and calibration are unchanged; its new G_i is the
 similarity that best maps its local keyframe poses onto the adjusted ones (rotation from the
 camera orientations, scale and translation from the camera centres). The adjusted keyframe
 poses are returned too: the pipeline gives the keyframes those and lets the other frames
 follow them (``tracking.follow_keyframes``; ``rigid_submaps`` keeps every pose on the G_i
-instead: fr1/rpy's all-frame ATE 2.53 cm against 2.00 cm). The adjusted trajectory is first
+instead, which was worse: docs/experiments.md). The adjusted trajectory is first
 brought back onto the pose graph's world by the same kind of fit over all keyframes, so the
 world frame does not move. Best effort: when any step fails, or too few keyframes take part,
 the pose graph's transforms are kept and the report says why.
@@ -47,7 +46,8 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from ..camera import Camera
+from ..camera import Camera, backproject_depth
+from ..camera_fit import refit_camera
 from ..config import GlobalBASettings
 from ..geometry import Sim3, rotation_angle_deg, rotation_between, se3_inverse
 from ..tracking import keyframe_poses_from_submaps
@@ -235,8 +235,6 @@ def _keyframe_depths(submaps: Sequence[SubmapResult], world_from_submap: Sequenc
     out); the overlap keyframe from its earlier submap, as in :func:`keyframe_poses_from_submaps`."""
     import torch
 
-    from ..camera import backproject_depth
-
     out: dict[int, np.ndarray] = {}
     for sm, G in zip(submaps, world_from_submap):
         depth = np.asarray(getattr(sm, "depth", None))
@@ -289,9 +287,7 @@ def _adjust(kf: dict[int, np.ndarray], frame_pairs: Sequence[tuple[int, int]], s
     W, H = (int(v) for v in source.original_size)
     if settings.refine_calibration:
         # refined in COLMAP's OPENCV model (k1, k2, p1, p2): FULL_OPENCV's rational terms k4-k6
-        # take any value when free (fr1/rpy: k3 75, k6 72); the run's k3 is refit away first
-        from ..camera_fit import refit_camera
-
+        # take any value when free (docs/experiments.md); the run's k3 is refit away first
         model, params = refit_camera(camera.scaled(W, H))[0].to_colmap("OPENCV")
     else:
         model, params = camera.scaled(W, H).to_colmap("FULL_OPENCV")
@@ -346,10 +342,10 @@ def _adjust(kf: dict[int, np.ndarray], frame_pairs: Sequence[tuple[int, int]], s
         stats["initial_points"] = int(rec.num_points3D())
         stats["initial_reprojection_error"] = float(rec.compute_mean_reprojection_error())
         ba = pycolmap.BundleAdjustmentOptions()
-        # The Gaussian BA's calibration is a consensus of per-submap estimates (fr1/rpy: 15 px from
-        # the factory camera); held fixed, its error bends the adjusted chain
+        # The Gaussian BA's calibration is a consensus of per-submap estimates, pixels off the
+        # factory camera on real data; held fixed, its error bends the adjusted chain
         ba.refine_focal_length = ba.refine_extra_params = bool(settings.refine_calibration)
-        ba.refine_principal_point = False  # fr1/rpy: 2.82 cm with it free, 2.53 cm held
+        ba.refine_principal_point = False  # free, it was worse (docs/experiments.md)
         ba.print_summary = False
         ba.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
         ba.ceres.loss_function_scale = float(settings.loss_scale)
@@ -457,7 +453,7 @@ def _colmap_output_to(path: Path):
     """Send this process's stderr (file descriptor 2) to ``path`` while COLMAP works.
 
     The point triangulator and bundle adjuster print their INFO lines through a glog that
-    ``pycolmap.logging.minloglevel`` does not reach (pycolmap 4.2: some 1500 lines on fr1/rpy).
+    ``pycolmap.logging.minloglevel`` does not reach (pycolmap 4.2: some 1500 lines a run).
     Afterwards COLMAP's errors go to the log, and anything else written meanwhile (a Python
     warning) is written to stderr again.
     """

@@ -41,12 +41,14 @@ from typing import Optional
 
 import numpy as np
 import torch
+from scipy.optimize import minimize_scalar
+from scipy.spatial import cKDTree
 
 from ..config import GNASettings
 from ..geometry import Sim3
 from ..render import SH_C0
 from ..types import SubmapResult
-from .camera_tied import camera_center
+from .camera_tied import camera_center, camera_tied_init, find_shared_frames
 
 log = logging.getLogger(__name__)
 
@@ -164,8 +166,6 @@ def _select(submap: SubmapResult, to_other: Sim3, other: SubmapResult, other_vie
 
 def median_nn_spacing(points: np.ndarray) -> float:
     """Median nearest-neighbour distance of [N, 3] points (N >= 2)."""
-    from scipy.spatial import cKDTree
-
     if len(points) < 2:
         return float("nan")
     d, _ = cKDTree(points).query(points, k=2)
@@ -245,8 +245,6 @@ class _Objective:
 
     def refresh(self, u: float) -> None:
         """Recompute the k nearest neighbours (both directions) at scale e^u."""
-        from scipy.spatial import cKDTree
-
         k_ab = min(self.settings.k_neighbors, len(self.p_b))
         k_ba = min(self.settings.k_neighbors, len(self.mu_a))
         mb = self.src_means(u)
@@ -359,8 +357,6 @@ def gna_refine(ref: SubmapResult, src: SubmapResult, init: Sim3, s0: Optional[fl
 
     bound = settings.max_log_scale_step if mode == "sequential" else settings.verify_max_log_scale
     lo, hi = u0 - bound, u0 + bound
-    from scipy.optimize import minimize_scalar
-
     u = u0
     for tau in settings.tau_schedule:
         stage = GNAStage(float(tau), u, u, float("nan"), 0)
@@ -390,9 +386,8 @@ def gna_refine(ref: SubmapResult, src: SubmapResult, init: Sim3, s0: Optional[fl
     # Inlier fraction and colour correlation are loop-verification tests (they reject other
     # scenes, see the module docstring). Sequential
     # submaps are the same scene by construction and start from the camera-tied transform:
-    # there the paper's rule alone applies (keep s* when it lowers the normalised objective).
-    # On fr1/rpy (COLMAP frontend) requiring it kept s0 on every edge: keyframe ATE 4.52 cm,
-    # against 4.34 cm without it.
+    # there the paper's rule alone applies (keep s* when it lowers the normalised objective);
+    # requiring the tests there too was worse on real data (docs/experiments.md).
     result.success = bool(np.isfinite(loss_star) and np.isfinite(loss_init)
                           and (mode == "sequential" or (inliers >= settings.min_inlier_fraction
                                                         and corr >= settings.min_color_correlation)))
@@ -417,8 +412,6 @@ def gna_refine(ref: SubmapResult, src: SubmapResult, init: Sim3, s0: Optional[fl
 def align_consecutive(ref: SubmapResult, src: SubmapResult, settings: GNASettings) -> GNAResult:
     """Sequential constraint ref_from_src between consecutive submaps: camera-tied init on the
     shared keyframes, then (when ``settings.enabled``) GNA scale refinement."""
-    from .camera_tied import camera_tied_init, find_shared_frames
-
     a, b = find_shared_frames(ref, src)  # the latest shared keyframe anchors GNA's selection
     init, s0 = camera_tied_init(ref, src)  # from every shared keyframe
     if not settings.enabled:

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from ..config import PoseGraphSettings
 from ..errors import OptimizationError
@@ -75,8 +76,6 @@ def _V(phi: np.ndarray, sigma: float) -> np.ndarray:
 
 def sim3_exp(xi: np.ndarray) -> Sim3:
     """[7] (rho, phi, sigma) -> Sim3."""
-    from scipy.spatial.transform import Rotation
-
     xi = np.asarray(xi, dtype=np.float64)
     rho, phi, sigma = xi[:3], xi[3:6], float(xi[6])
     R = Rotation.from_rotvec(phi).as_matrix()
@@ -85,8 +84,6 @@ def sim3_exp(xi: np.ndarray) -> Sim3:
 
 def sim3_log(T: Sim3) -> np.ndarray:
     """Sim3 -> [7] (rho, phi, sigma); inverse of :func:`sim3_exp` for rotation angles < pi."""
-    from scipy.spatial.transform import Rotation
-
     phi = Rotation.from_matrix(T.R).as_rotvec()
     sigma = float(np.log(T.s))
     rho = np.linalg.solve(_V(phi, sigma), T.t)

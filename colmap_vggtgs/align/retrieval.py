@@ -7,12 +7,9 @@ closest pair whose descriptor distance is below tau_r is kept.
 The paper uses SALAD (L2-normalised descriptors compared by Euclidean distance, tau_r = 1.05).
 The weights-free default here is VLAD over RootSIFT with a k-means vocabulary built on the
 sequence's own keyframes (:class:`VLADDescriptor`); its descriptors are L2-normalised too, so
-distances lie in [0, 2] (sqrt(2) = orthogonal) and are compared against the same tau_r.
-Measured with the defaults (16 words, 1000 RootSIFT features): TUM fr1/rpy at 640x480, the
-closest non-adjacent revisits 1.02-1.05 and every frame of another TUM scene (fr3/office)
->= 1.12; synthetic room at 160x120, an exact revisit ~0, a different scene >= 1.32, but
-frames only 10 degrees apart already 1.1-1.3. So tau_r = 1.05 keeps near-identical revisits
-and rejects other scenes; this weights-free descriptor recalls fewer loops than SALAD would.
+distances lie in [0, 2] (sqrt(2) = orthogonal) and are compared against the same tau_r,
+which keeps near-identical revisits and rejects other scenes (docs/experiments.md); this
+weights-free descriptor recalls fewer loops than SALAD would.
 """
 
 from __future__ import annotations

@@ -213,8 +213,7 @@ def bridge_gap(ref: SubmapResult, src: SubmapResult, source, min_inliers: int = 
     T_r = np.asarray(ref.cam_from_world[i_ref], np.float64)
     T_s = np.asarray(src.cam_from_world[i_src], np.float64)
     # Scale from the whole submaps' rendered depth (median of the per-frame medians), not from
-    # the two boundary frames: on fr1/rpy the last keyframe of a submap rendered 3x the depth of
-    # its others, and the link made every later submap 6x too small.
+    # the two boundary frames, whose depth can be far off the rest (docs/experiments.md).
     d_r, d_s = _median_depth(ref), _median_depth(src)
     scale = d_r / d_s if d_r > 0 and d_s > 0 else 1.0
     R = T_r[:3, :3].T @ T_s[:3, :3]

@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 
 from ..config import FrontendSettings
 from ..errors import ConfigError, WeightsError
@@ -60,8 +61,6 @@ def make_frontend(settings: FrontendSettings, device, sequence=None, perturb=Non
 
         logger.info("frontend: auto -> colmap (no VGGT weights found; %s)", _weights_howto())
         return ColmapFrontend(settings)
-    from dataclasses import replace
-
     from .vggt_frontend import VGGTFrontend
 
     logger.info("frontend: %s -> vggt (weights %s)", kind, path)

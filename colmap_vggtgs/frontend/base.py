@@ -9,11 +9,15 @@ Failures raise :class:`~colmap_vggtgs.errors.FrontendError` with the reason.
 A frontend may drop frames it cannot place (the COLMAP frontend drops unregistered
 frames); ``prior.frame_indices`` / ``prior.names`` then list the frames that remain, in
 window order, and the pipeline treats dropped frames as non-keyframes.
+
+To add a frontend, subclass :class:`Frontend` and implement :meth:`Frontend.infer`; the
+other hooks have do-nothing defaults (see ``examples/custom_frontend.py``).
 """
 
 from __future__ import annotations
 
-from typing import Optional, Protocol, Sequence, runtime_checkable
+from concurrent.futures import Future
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -22,16 +26,55 @@ from ..errors import FrontendError
 from ..types import Frame, WindowPrior
 
 
-@runtime_checkable
-class Frontend(Protocol):
-    """One window of frames in, one :class:`WindowPrior` out."""
+class Frontend:
+    """One window of frames in, one :class:`WindowPrior` out.
 
-    name: str
+    Subclasses implement :meth:`infer`. The optional hooks below default to doing nothing,
+    so the pipeline calls them on every frontend:
+
+    * :meth:`submit` computes a prior on the frontend's own threads (default: :meth:`infer`
+      at once, as a completed future); a frontend whose ``submit`` returns before the prior is
+      ready sets ``concurrent = True``, and the pipeline then submits up to ``capacity``
+      windows ahead of the bundle adjustment (``frontend.overlap``);
+    * :meth:`shrink` makes the next call use less GPU memory after an out-of-memory error
+      (default: nothing to shrink);
+    * :meth:`close` releases threads or models once the submap stage ends.
+    """
+
+    name: str = "custom"  # recorded in OUT/run.json; "vggt" also builds the loop bridges
+    concurrent: bool = False  # submit() returns before the prior is ready (threads of its own)
+    reserved_cores: int = 0  # CPU cores kept busy elsewhere (BA worker processes); set by the pipeline
 
     def infer(self, frames: list[Frame], images: np.ndarray) -> WindowPrior:
         """``frames``: the window's S frames; ``images``: [S, H, W, 3] float32 RGB in [0, 1]
         at the working resolution. Raises FrontendError when no prior can be made."""
-        ...
+        raise NotImplementedError(f"{type(self).__name__} must implement infer(frames, images)")
+
+    def submit(self, frames: list[Frame], images: np.ndarray) -> "Future[WindowPrior]":
+        """The prior of :meth:`infer` as a future (here: computed at once)."""
+        fut: Future[WindowPrior] = Future()
+        try:
+            fut.set_result(self.infer(frames, images))
+        except Exception as e:  # delivered by fut.result(), as a thread pool would
+            fut.set_exception(e)
+        return fut
+
+    @property
+    def capacity(self) -> int:
+        """Windows :meth:`submit` computes at the same time."""
+        return 1
+
+    @property
+    def busy_seconds(self) -> float:
+        """Summed wall time spent computing priors on the frontend's own threads."""
+        return 0.0
+
+    def shrink(self) -> bool:
+        """Use less GPU memory from the next call on; False when there is nothing left to shrink."""
+        return False
+
+    def close(self) -> None:
+        """Stop the frontend's threads (windows not started are cancelled)."""
 
 
 def check_window(frames: Sequence[Frame], images: np.ndarray, min_frames: int = 1) -> tuple[int, int, int]:

@@ -14,7 +14,7 @@ Per window:
 4. incremental mapping; the reconstruction with the most registered images (then
    points) is kept; when fewer than 80 % of the frames register, the mapping is re-run
    on the same matches with COLMAP's stricter initialisation and the self-calibrated
-   focal held fixed (this rescued 2 of 3 poorly registered windows of fr1/rpy);
+   focal held fixed (it rescues most poorly registered windows: docs/experiments.md);
 4b. when the kept model's focal departs from the self-calibrated one by more than 25 %,
    it is bundle-adjusted again with that focal fixed (same registration; see
    :meth:`ColmapFrontend._refix_focal`): the low-parallax focal / baseline trade-off
@@ -61,12 +61,13 @@ from typing import Optional
 
 import cv2
 import numpy as np
+from scipy.optimize import minimize_scalar
 
 from ..camera import Camera
 from ..config import FrontendSettings
 from ..errors import FrontendError
 from ..types import Frame, WindowPrior
-from .base import build_prior, check_window
+from .base import Frontend, build_prior, check_window
 
 logger = logging.getLogger(__name__)
 
@@ -75,9 +76,8 @@ RANSAC_SEED = 0  # two-view geometry RANSAC (COLMAP's default, -1, is a new seed
 REFIX_BA_ITERATIONS = 300  # Ceres iterations per re-adjustment at a fixed focal (see _refix_focal)
 REFIX_MAX_ERROR_PX = 4.0  # points reprojecting worse after it are removed
 # A window whose best model has a focal this many times away from the self-calibrated one
-# (after the re-adjustment) fails: on fr1/rpy such models (702 and 2264 px against 253 px at
-# 320x240, 4 and 6 of 25 frames registered) gave submaps whose camera paths were 13x and 23x
-# too long for their depth, and the chain of submaps inherited that.
+# (after the re-adjustment) fails: such submaps' camera paths do not fit their depth, and the
+# chain of submaps inherits that (docs/experiments.md).
 MAX_FOCAL_DEPARTURE = 2.0
 # frontend.colmap_workers = 0: the cores less one (this process) and ``reserved_cores`` (BA
 # worker processes), at most this many
@@ -160,10 +160,11 @@ def _quiet_colmap(pycolmap):
                 pycolmap.logging.minloglevel = _LOG_STATE["saved"]
 
 
-class ColmapFrontend:
+class ColmapFrontend(Frontend):
     """pycolmap SfM per window (see the module docstring)."""
 
     name = "colmap"
+    concurrent = True  # submit() runs windows on a thread pool
 
     def __init__(self, settings: Optional[FrontendSettings] = None, splat: int = 3,
                  num_threads: int = -1, workdir: Optional[Path] = None,
@@ -173,7 +174,7 @@ class ColmapFrontend:
         """``splat``: odd side of the square each observation's depth is written to;
         ``workdir``: keep COLMAP's files there, one sub-folder per window (None: a temporary folder);
         ``fix_self_calibrated_focal``: hold the homography focal fixed in COLMAP's BA
-        (on fr1/rpy this registers fewer frames with worse rotations, so it is off);
+        (it registered fewer frames with worse rotations on real data, so it is off);
         ``relaxed_init``: accept initial pairs with >= 50 inliers and >= 4 deg
         triangulation angle (COLMAP: 100 and 16, tuned for photo collections);
         ``min_registered_fraction`` / ``max_retries``: when fewer frames register, the
@@ -207,7 +208,7 @@ class ColmapFrontend:
         self._local = threading.local()  # per-window state: ticket, self-calibrated focal
         self._pool: Optional[ThreadPoolExecutor] = None
         self._busy_lock = threading.Lock()
-        self.busy_seconds = 0.0  # summed wall time of every window's prior (all threads)
+        self._busy_seconds = 0.0  # summed wall time of every window's prior (all threads)
         self.reserved_cores = 0  # cores kept busy elsewhere (BA worker processes); see workers
 
     @property
@@ -218,6 +219,16 @@ class ColmapFrontend:
     @focal_prior.setter
     def focal_prior(self, value: Optional[float]) -> None:
         self._local.focal_prior = value
+
+    @property
+    def busy_seconds(self) -> float:
+        """Summed wall time of every window's prior (all threads)."""
+        return self._busy_seconds
+
+    @property
+    def capacity(self) -> int:
+        """Windows :meth:`submit` runs at the same time (:attr:`workers`)."""
+        return self.workers
 
     @property
     def workers(self) -> int:
@@ -266,7 +277,7 @@ class ColmapFrontend:
         finally:
             self._board.publish(ticket, size, None)  # no-op when the window published its estimate
             with self._busy_lock:
-                self.busy_seconds += time.perf_counter() - t0
+                self._busy_seconds += time.perf_counter() - t0
 
     # ------------------------------------------------------------------
     def _run(self, frames: list[Frame], images: np.ndarray, work: Path) -> WindowPrior:
@@ -308,7 +319,7 @@ class ColmapFrontend:
         matching.num_threads = self._threads
         matching.use_gpu = False
         # Two-view RANSAC draws a fresh random seed per run unless given one; the registration
-        # of weak windows then changes from run to run (fr1/rpy window 0: 168, 255 or 880 px).
+        # of weak windows then changes from run to run (docs/experiments.md).
         verification = pycolmap.TwoViewGeometryOptions()
         verification.ransac.random_seed = RANSAC_SEED
         if s.colmap_exhaustive:
@@ -371,8 +382,8 @@ class ColmapFrontend:
                                ", ".join(by_local.get(n, n) for n in sorted(dropped)))
         n_min = max(2, int(np.ceil(s.colmap_min_registered * S)))
         if rec.num_reg_images() < n_min:
-            # On fr1/rpy a 3-of-25 window became a submap whose camera path was 23x too long for
-            # its depth (1.1-2.4x for the others), and the scale of every later submap followed it.
+            # A barely registered window's submap has a camera path far too long for its depth,
+            # and the scale of every later submap follows it (docs/experiments.md).
             raise FrontendError(
                 f"colmap frontend: only {rec.num_reg_images()} of {S} frames of the window "
                 f"{frames[0].name}..{frames[-1].name} registered (need {n_min}, "
@@ -407,10 +418,9 @@ class ColmapFrontend:
     def _refix_focal(self, pycolmap, rec):
         """Re-adjust a model whose SfM focal departs from the self-calibrated focal.
 
-        With little parallax, focal length and baseline trade off in SfM: on fr1/rpy one window
-        ended at 168 px (the factory focal is 259 px at 320x240) with camera paths 14x too long
-        for their depth, and the submap chain inherits that scale. Both solutions reproject
-        equally well (0.51 px), so the model is bundle-adjusted again with the focal fixed at
+        With little parallax, focal length and baseline trade off in SfM: a window can end at a
+        focal far from the true one with camera paths too long for their depth, and the submap
+        chain inherits that scale (docs/experiments.md). Both solutions reproject equally well, so the model is bundle-adjusted again with the focal fixed at
         the self-calibrated value (same registration and tracks; points that end above
         ``REFIX_MAX_ERROR_PX`` are removed and the adjustment repeated). The re-adjusted model
         is kept when its mean reprojection error stays within 2x of the original.
@@ -501,7 +511,7 @@ class ColmapFrontend:
                   if len(g.inlier_matches) >= 50 and int(g.config) in (_PANORAMIC, _PLANAR_OR_PANORAMIC)]
             f = focal_from_homographies(hs, W, H)
             # one camera per sequence: the median over the windows so far is steadier than one
-            # window's estimate (fr1/rpy: 253-275 px at 320x240), and it stands in for windows
+            # window's estimate (docs/experiments.md), and it stands in for windows
             # without rotation-dominated pairs
             ticket = self._local.ticket  # set by _infer_ticket, the only caller's caller
             self._board.publish(ticket, (W, H), f)
@@ -629,9 +639,9 @@ def frame_depths(rec) -> dict[int, float]:
 def drop_depth_outliers(rec, max_ratio: float) -> list[str]:
     """Deregister images whose points sit at a depth ``max_ratio`` x off the window's median.
 
-    On fr1/rpy window 6 SfM registered 7 of 25 frames "inside" the scene: the points they see lie
-    at 0.04-0.05 units where the other frames see them at 0.9-1.0, and their poses were off by
-    2-4 cm; as keyframes they carried floaters into the submap and the alignment. Dropped here,
+    SfM can register frames "inside" the scene, whose points lie far nearer than the other
+    frames see them and whose poses are centimetres off (docs/experiments.md); as keyframes they
+    carry floaters into the submap and the alignment. Dropped here,
     they become non-keyframes and are tracked against the submap instead (so a real close-up
     dropped by mistake still gets a pose). Returns the names.
     """
@@ -677,8 +687,6 @@ def focal_from_homographies(homographies: list[np.ndarray], width: int, height: 
     (f unobservable) are ignored. Returns the median over the remaining pairs, or None
     when fewer than ``min_pairs`` remain.
     """
-    from scipy.optimize import minimize_scalar
-
     C = np.array([[1.0, 0.0, width / 2.0], [0.0, 1.0, height / 2.0], [0.0, 0.0, 1.0]])
     C_inv = np.linalg.inv(C)
     size = max(width, height)

@@ -25,13 +25,16 @@ each window's noise is deterministic and different windows differ.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Literal, Optional, get_args
 
 import numpy as np
 
 from ..errors import FrontendError
 from ..types import Frame, WindowPrior
-from .base import build_prior, check_window, make_window_local
+from .base import Frontend, build_prior, check_window, make_window_local
+
+
+PoseNoise = Literal["gaussian", "fixed"]
 
 
 @dataclass
@@ -45,7 +48,7 @@ class PriorPerturbation:
     depth_scale_err: float = 0.0  # depth multiplied by 1 + this relative to the poses (e.g. 0.05)
     depth_noise: float = 0.0  # per-pixel relative depth noise std
     window_scale: float = 1.0  # unit of the window (translations and depth multiplied by it)
-    pose_noise: str = "gaussian"  # "gaussian": the std above; "fixed": every frame off by exactly that much
+    pose_noise: PoseNoise = "gaussian"  # "gaussian": the std above; "fixed": every frame off by exactly that much
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -53,7 +56,7 @@ class PriorPerturbation:
             raise ValueError("focal_scale and window_scale must be > 0")
         if min(self.rot_noise_deg, self.trans_noise, self.depth_noise) < 0:
             raise ValueError("noise levels must be >= 0")
-        if self.pose_noise not in ("gaussian", "fixed"):
+        if self.pose_noise not in get_args(PoseNoise):
             raise ValueError(f"pose_noise must be 'gaussian' or 'fixed', got {self.pose_noise!r}")
         if self.depth_scale_err <= -1:
             raise ValueError("depth_scale_err must be > -1")
@@ -67,7 +70,7 @@ def _random_rotation(rng: np.random.Generator, std_deg: float, fixed: bool = Fal
     return np.eye(3) + np.sin(angle) * Kx + (1 - np.cos(angle)) * Kx @ Kx
 
 
-class GroundTruthFrontend:
+class GroundTruthFrontend(Frontend):
     """Frontend that reads poses, K and depth of a synthetic sequence.
 
     ``sequence``: a SyntheticSequence (``images``, ``depth``, ``cam_from_world``,

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import replace
 from typing import Any, Optional
 
 import numpy as np
@@ -30,12 +31,12 @@ import torch
 from ..config import FrontendSettings
 from ..errors import FrontendError
 from ..types import Frame, WindowPrior
-from .base import build_prior, check_window
+from .base import Frontend, build_prior, check_window
 
 logger = logging.getLogger(__name__)
 
 
-class VGGTFrontend:
+class VGGTFrontend(Frontend):
     """VGGT-1B per window. ``model``: an already built network (tests pass a tiny
     random-weight one); None loads the checkpoint resolved from ``settings.vggt_weights``
     (raises WeightsError with instructions when there is none)."""
@@ -54,6 +55,13 @@ class VGGTFrontend:
             model = load_vggt(self.settings.vggt_weights, self.device, aggregator_dtype=agg_dtype)
         self.model = model
         self.last_timings: dict[str, float] = {}
+
+    def shrink(self) -> bool:
+        """Halve the frames per DPT head chunk (after an out-of-memory error)."""
+        if self.settings.vggt_chunk <= 1:
+            return False
+        self.settings = replace(self.settings, vggt_chunk=max(1, self.settings.vggt_chunk // 2))
+        return True
 
     def infer(self, frames: list[Frame], images: np.ndarray) -> WindowPrior:
         """Prior for one window; ``images`` [S, H, W, 3] float32 in [0, 1] (working res)."""

@@ -11,11 +11,14 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import os
 import shutil
 import uuid
 from pathlib import Path
 from typing import Any, Iterator
+
+import numpy as np
 
 from colmap_vggtgs.errors import ExportError
 
@@ -97,10 +100,6 @@ def atomic_write_json(path: str | os.PathLike, obj: Any, indent: int = 2) -> Pat
 
 
 def _json_safe(v: Any) -> Any:
-    import math
-
-    import numpy as np
-
     if isinstance(v, dict):
         return {str(k): _json_safe(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):

@@ -21,7 +21,8 @@ from __future__ import annotations
 import logging
 import math
 import re
-from collections import OrderedDict
+from collections import OrderedDict, deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Iterator, Optional, Sequence
@@ -31,7 +32,9 @@ import numpy as np
 from ..config import InputSettings
 from ..errors import InputError
 from ..types import Frame
-from .images import IMAGE_EXTS, is_image_file, load_image, resize_image, to_float_rgb, verify_image
+from .images import (IMAGE_EXTS, is_image_file, load_image, read_image_rgb8, resize_image, to_float_rgb,
+                     verify_image, working_size)
+from .tum import read_rgb_txt
 
 logger = logging.getLogger(__name__)
 
@@ -108,8 +111,6 @@ class FrameSource:
 
     def load_original(self, frame: Frame | int) -> np.ndarray:
         """Uint8 RGB [H, W, 3] at the input resolution (EXIF orientation applied)."""
-        from .images import read_image_rgb8
-
         fr = self.frames[frame] if isinstance(frame, (int, np.integer)) else frame
         if self.kind == "video":
             return self._video.read(fr.video_index)
@@ -134,8 +135,6 @@ class FrameSource:
             return np.zeros((0, self.size[1], self.size[0], 3), np.float32)
         if not self.random_access or threads <= 1 or len(frames) == 1:
             return np.stack([self.load(f) for f in frames])
-        from concurrent.futures import ThreadPoolExecutor
-
         with ThreadPoolExecutor(min(int(threads), len(frames)), thread_name_prefix="colmap-vggtgs-read") as pool:
             return np.stack(list(pool.map(self.load, frames)))
 
@@ -144,9 +143,6 @@ class _ReadAhead:
     """``FrameSource.load`` with the next ``ahead`` frames of ``frames`` decoded on threads."""
 
     def __init__(self, source: FrameSource, frames: Sequence[Frame], ahead: int) -> None:
-        from collections import deque
-        from concurrent.futures import ThreadPoolExecutor
-
         self.source, self.ahead = source, int(ahead)
         self._order = iter(list(frames))
         self._pending: deque = deque()  # (frame index, Future of its image), in order
@@ -226,8 +222,6 @@ def _read_folder(folder: Path, settings: InputSettings) -> FrameSource:
 
 
 def _read_tum(seq_dir: Path, input_dir: Path, settings: InputSettings) -> FrameSource:
-    from .tum import read_rgb_txt
-
     entries = read_rgb_txt(seq_dir / "rgb.txt")
     paths, names, stamps, missing = [], [], [], []
     for t, rel in entries:
@@ -284,8 +278,6 @@ def _build_image_source(kind: str, root: Path, paths: list[Path], names: list[st
                 "same-size frames, or set input.allow_mixed_sizes: true to resize them to the first")
         logger.warning("%d image(s) differ in size from %dx%d and are resized to it (allow_mixed_sizes)",
                        len(odd), *first)
-    from .images import working_size
-
     frames = [Frame(index=k, name=names[i], path=paths[i], timestamp=float(stamps[i]))
               for k, i in enumerate(selected)]
     return FrameSource(kind=kind, root=root, frames=frames, original_size=first,
@@ -418,8 +410,6 @@ def _read_video(path: Path, settings: InputSettings) -> FrameSource:
                          "at least 2 are needed")
     frames = [Frame(index=k, name=f"frame_{i:06d}.png", path=None, timestamp=times[i] / 1000.0, video_index=i)
               for k, i in enumerate(picked)]
-    from .images import working_size
-
     logger.info("video %s: %d frames (%.3g fps, %dx%d), %d selected", path, n, fps, W, H, len(frames))
     return FrameSource(kind="video", root=path, frames=frames, original_size=(W, H),
                        size=working_size(W, H, settings.max_size), settings=settings,

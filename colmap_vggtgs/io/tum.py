@@ -12,6 +12,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import InputError
+from ..geometry import rotmat_to_quat_wxyz
 
 # The factory calibration of the TUM RGB-D Freiburg 1 colour camera (the dataset's
 # "calibrated" intrinsics, fr1/*), 640x480, OpenCV pixel convention.
@@ -33,8 +34,6 @@ def quat_xyzw_to_rotmat(q: np.ndarray) -> np.ndarray:
 
 def rotmat_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
     """[..., 3, 3] -> [..., 4] unit quaternions (x, y, z, w) with w >= 0."""
-    from ..geometry import rotmat_to_quat_wxyz
-
     q = rotmat_to_quat_wxyz(np.asarray(R, dtype=np.float64))
     return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
 

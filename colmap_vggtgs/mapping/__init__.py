@@ -3,7 +3,7 @@ the joint bundle adjustment with camera self-calibration (entry: :func:`run_subm
 
 from .ba import SubmapBA, run_submap_ba
 from .gaussian_init import init_gaussians_from_prior
-from .store import load_submap, save_submap, submap_folder
+from .store import StoredSubmap, SubmapCache, load_submap, save_submap, submap_folder
 
 __all__ = ["run_submap_ba", "init_gaussians_from_prior", "save_submap", "load_submap", "submap_folder",
-           "SubmapBA"]
+           "SubmapBA", "StoredSubmap", "SubmapCache"]

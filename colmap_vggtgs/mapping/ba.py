@@ -28,14 +28,16 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, Optional
 
 import numpy as np
 import torch
 
+from ..camera import Camera, distort_normalized, unproject_pixels
 from ..config import BASettings
 from ..errors import OptimizationError
+from ..render.parameterization import CalibrationParameters, PoseParameters
 from ..types import Gaussians, SubmapResult, WindowPrior
 from .densify import GAUSSIAN_FIELDS, GradientStats, densify_and_prune
 from .gaussian_init import init_gaussians_from_prior
@@ -72,8 +74,6 @@ class SubmapBA:
 
     def __init__(self, prior: WindowPrior, settings: BASettings, device: torch.device | str,
                  index: int = 0) -> None:
-        from ..render.parameterization import CalibrationParameters, PoseParameters
-
         settings.validate()
         self.settings = settings
         self.prior = prior
@@ -458,11 +458,10 @@ def refines_poses(settings: BASettings, prior: WindowPrior) -> bool:
     """Whether the BA refines the window's poses: ``settings.refine_poses`` on / off, and for
     auto, every prior except SfM's (:data:`SFM_PRIOR_SOURCES`).
 
-    The COLMAP frontend's poses minimise the SIFT reprojection error of the window's tracks. On
-    fr1/rpy's windows the photometric refinement at the default 320 px working size moved them
-    away from the ground truth (Sim(3)-aligned window ATE, mean of windows 0, 1, 3 and 4: 13.2 mm
-    as SfM left them, 19.0 mm refined; later windows within +-1 mm), while the Gaussians and the
-    calibration still gain from the joint optimisation. VGGT's feed-forward poses are what the
+    The COLMAP frontend's poses minimise the SIFT reprojection error of the window's tracks; the
+    photometric refinement at the default 320 px working size moved them away from the ground
+    truth (docs/experiments.md), while the Gaussians and the calibration still gain from the
+    joint optimisation. VGGT's feed-forward poses are what the
     paper's BA refines.
     """
     if settings.refine_poses != "auto":
@@ -501,8 +500,6 @@ def _carry_means(X: torch.Tensor, k_from: torch.Tensor, T_from: torch.Tensor, k_
     without gradients to find them; when gradients are needed it runs once more, seeing a
     harmless pixel in their place, so no NaN reaches the calibration or pose gradients.
     """
-    from ..camera import distort_normalized, unproject_pixels
-
     R0, t0 = T_from[:, :3, :3], T_from[:, :3, 3]
     xc = torch.einsum("nij,nj->ni", R0, X) + t0
     z = xc[:, 2:3]
@@ -609,14 +606,10 @@ def warm_up(device: torch.device | str, settings: BASettings, width: int, height
     """Run a few iterations of a tiny two-frame BA at the working size on ``device``.
 
     On CUDA the first BA of a run otherwise pays for the CUDA context, the Triton projection
-    kernels' compilation and gsplat's extension load (about 10 s on an H200); the pipeline calls
+    kernels' compilation and gsplat's extension load (seconds: docs/benchmarks.md); the pipeline calls
     this on a background thread while it selects keyframes. Global random generators are left
     as they were. Returns the seconds it took.
     """
-    from dataclasses import replace
-
-    from ..camera import Camera
-
     t0 = time.perf_counter()
     rng = np.random.default_rng(0)
     S, H, W = 2, int(height), int(width)

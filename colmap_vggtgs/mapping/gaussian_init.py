@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 
 import numpy as np
+from scipy.spatial import cKDTree
 import torch
 
 from ..camera import Camera, unproject_pixels
@@ -39,8 +40,6 @@ def nearest_neighbour_distance(points: np.ndarray) -> np.ndarray:
     Coincident points (distance 0) and single-point inputs get the median positive
     distance (or 1 when none exists) so that log-scales stay finite.
     """
-    from scipy.spatial import cKDTree
-
     n = len(points)
     if n < 2:
         return np.ones(n, dtype=np.float64)

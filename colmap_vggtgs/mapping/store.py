@@ -9,15 +9,22 @@ Layout of one submap folder::
 
 The folder is written next to its destination under a temporary name and renamed into place,
 so an existing folder is always complete: a crash leaves either the old or the new state.
+
+The driver holds each finished submap as a :class:`StoredSubmap`: a ``SubmapResult`` whose
+Gaussians and rendered depth stay on disk and are read back on access through a small LRU
+(:class:`SubmapCache`), so a long input does not keep every submap's map resident.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
 import shutil
+import threading
 import uuid
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +40,8 @@ FORMAT_VERSION = 1
 RESULT_JSON = "result.json"
 STATE_FILE = "state.safetensors"
 _GAUSSIAN_PREFIX = "gaussians."
+CACHE_SIZE = 4  # submaps whose Gaussians and depth the driver keeps in memory at once
+HEAVY_FIELDS = ("gaussians", "depth")  # SubmapResult fields that a StoredSubmap leaves on disk
 
 
 def submap_folder(out_dir: str | Path, index: int) -> Path:
@@ -118,3 +127,73 @@ def load_submap(folder: str | Path) -> SubmapResult:
         status=meta["status"],
         message=meta["message"],
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# Finished submaps that stay on disk
+# ---------------------------------------------------------------------------------------------
+class SubmapCache:
+    """The last ``capacity`` submaps read back from their folders (least recently used out)."""
+
+    def __init__(self, capacity: int = CACHE_SIZE) -> None:
+        self.capacity = max(int(capacity), 1)
+        self._items: OrderedDict[Path, SubmapResult] = OrderedDict()
+        self._lock = threading.RLock()  # the alignment prefetch thread reads submaps too
+        self.loads = 0  # folders read so far (tests and logs)
+
+    def get(self, folder: Path) -> SubmapResult:
+        folder = Path(folder)
+        with self._lock:
+            res = self._items.get(folder)
+            if res is not None:
+                self._items.move_to_end(folder)
+                return res
+            res = load_submap(folder)
+            self.loads += 1
+            self.put(folder, res)
+            return res
+
+    def put(self, folder: Path, res: SubmapResult) -> None:
+        with self._lock:
+            self._items[Path(folder)] = res
+            self._items.move_to_end(Path(folder))
+            while len(self._items) > self.capacity:
+                self._items.popitem(last=False)
+
+    def stored(self, res: SubmapResult, folder: Path) -> "StoredSubmap":
+        """A :class:`StoredSubmap` for ``res`` (full or header) saved in ``folder``."""
+        return StoredSubmap(res, folder, self)
+
+
+class StoredSubmap(SubmapResult):
+    """A :class:`~colmap_vggtgs.types.SubmapResult` whose ``gaussians`` and ``depth`` are read
+    from ``folder`` (``OUT/submaps/NNN``) when accessed, through a shared :class:`SubmapCache`.
+
+    Every other field is held in memory. The heavy fields are read-only: consumers (alignment,
+    tracking, export) only read them, and a change would be lost when the entry is evicted.
+    """
+
+    def __init__(self, header: SubmapResult, folder: Path, cache: SubmapCache) -> None:
+        for f in dataclasses.fields(SubmapResult):
+            if f.name not in HEAVY_FIELDS:
+                object.__setattr__(self, f.name, getattr(header, f.name))
+        object.__setattr__(self, "folder", Path(folder))
+        object.__setattr__(self, "_cache", cache)
+
+    @property
+    def gaussians(self):  # type: ignore[override]
+        return self._cache.get(self.folder).gaussians
+
+    @property
+    def depth(self):  # type: ignore[override]
+        return self._cache.get(self.folder).depth
+
+    def load(self) -> SubmapResult:
+        """The full result as saved."""
+        return self._cache.get(self.folder)
+
+    def __repr__(self) -> str:
+        return f"StoredSubmap(index={self.index}, frames={len(self.frame_indices)}, folder={str(self.folder)!r})"
+
+    __eq__ = object.__eq__  # the dataclass equality would read both maps from disk
+    __hash__ = object.__hash__

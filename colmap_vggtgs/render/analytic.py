@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import torch
 
-from .projection import (EPS2D, Projection, broadcast_calib, cull_mask, max_radius2_tensor)
+from .projection import EPS2D, Projection, broadcast_calib, covar_from_6, cull_mask, max_radius2_tensor
 
 
 def _forward_terms(means, covars6, viewmats, calib, r2_max, width, height, near, far, eps2d,
@@ -54,8 +54,6 @@ def _forward_terms(means, covars6, viewmats, calib, r2_max, width, height, near,
     m10, m11, m12 = a01 * iz, a11 * iz, -(a01 * u + a11 * v) * iz
     J = torch.stack([torch.stack([fx * m00, fx * m01, fx * m02], -1),
                      torch.stack([fy * m10, fy * m11, fy * m12], -1)], -2)  # [C, N, 2, 3]
-    from .projection import covar_from_6
-
     S = covar_from_6(covars6)  # [N, 3, 3]
     Sc = torch.einsum("cij,njk,clk->cnil", R, S, R)  # [C, N, 3, 3]
     JS = J @ Sc  # [C, N, 2, 3]

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import torch
 
 from ..camera import max_radius2
+from ..geometry import quat_wxyz_to_rotmat
 
 EPS2D = 0.3  # px^2 low-pass blur added to every projected covariance (gsplat's eps2d)
 # Screen-space extent in standard deviations, gsplat's 3.33 > sqrt(2 ln 255) = 3.329: with the
@@ -59,8 +60,6 @@ def quat_scale_to_covar6(quats: torch.Tensor, log_scales: torch.Tensor) -> torch
 
     quats: [N, 4] wxyz (any norm); log_scales: [N, 3] log standard deviations.
     """
-    from ..geometry import quat_wxyz_to_rotmat
-
     R = quat_wxyz_to_rotmat(quats)
     M = R * torch.exp(log_scales)[..., None, :]
     S = M @ M.transpose(-1, -2)

@@ -867,9 +867,8 @@ class VGGT(nn.Module):
         seconds; with the default automatic dynamic shapes, a second window size makes the
         frame-count dimension dynamic instead of recompiling for every size).  Needs a
         working Triton; numerics change only at rounding level.  ``compile_kwargs`` go to
-        ``torch.compile``.  Opt-in and experimental: measured 0.49 s -> 0.35 s for a
-        25-frame 518x392 window on an H100 (bf16), but not yet validated over many window
-        sizes (see ``examples/bench_vggt.py --compile --verify``).
+        ``torch.compile``.  Opt-in and experimental: faster (docs/benchmarks.md) but not yet
+        validated over many window sizes (see ``examples/bench_vggt.py --compile --verify``).
         """
         agg = self.aggregator
         for fn, blocks in (

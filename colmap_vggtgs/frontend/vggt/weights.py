@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import os
 from collections.abc import Mapping
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -250,8 +251,6 @@ def load_vggt(
         raise WeightsError(f"no VGGT weights found. {_HOWTO}")
     cfg = config or VGGTConfig()
     if cfg.enable_point != enable_point:
-        from dataclasses import replace
-
         cfg = replace(cfg, enable_point=enable_point)
     sd = read_state_dict(resolved)
     with torch.device("meta"):
