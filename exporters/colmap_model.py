@@ -212,8 +212,8 @@ def _remove_outliers(points: np.ndarray, nb_neighbors: int, std_ratio: float) ->
 
     The algorithm of open3d's ``remove_statistical_outlier`` (mean distance to the
     ``nb_neighbors`` nearest points, the point itself included; keep those below
-    mean + std_ratio * std over the cloud), on scipy's KD-tree: importing open3d costs
-    seconds (it pulls in dash/plotly).
+    mean + std_ratio * std over the cloud), on scipy's KD-tree: open3d is not a dependency
+    (about 0.9 GB with its web stack and 1.2 s to import, for this one filter).
     """
     if len(points) <= nb_neighbors + 1:
         return np.arange(len(points))
