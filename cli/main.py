@@ -14,6 +14,8 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
+from . import nvs as _nvs
+
 log = logging.getLogger("colmap_vggtgs")
 
 
@@ -86,6 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--gt", type=Path, help="ground-truth trajectory (TUM) to score both")
     c.add_argument("--gt-calib", type=Path, help="ground-truth calibration JSON to score both")
     c.add_argument("--gt-timestamps", choices=["stamp", "index"], default="stamp")
+    _nvs.add_parser(sub)
     return p
 
 
@@ -213,7 +216,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from colmap_vggtgs.errors import ColmapVggtgsError
 
     try:
-        return {"reconstruct": _cmd_reconstruct, "evaluate": _cmd_evaluate, "compare": _cmd_compare}[args.command](args)
+        return {"reconstruct": _cmd_reconstruct, "evaluate": _cmd_evaluate, "compare": _cmd_compare,
+                "nvs": _nvs.run}[args.command](args)
     except ColmapVggtgsError as e:
         print(f"error: {_one_line(str(e))}", file=sys.stderr)
         return e.exit_code
