@@ -406,6 +406,9 @@ class PlyNVSReport:
              "device_name": self.device_name, "camera_before": r.camera_before.to_dict(),
              "settings": dataclasses.asdict(self.settings),
              "lpips": None, "lpips_note": "not computed: LPIPS needs network weights that cannot be downloaded here"}
+        if r.after_color_alignment is not None:
+            d["after_color_alignment"] = {"psnr": r.after_color_alignment.psnr, "ssim": r.after_color_alignment.ssim,
+                                          "gain": r.color_gain, "offset": r.color_offset}
         if r.after is not None:
             d["after"] = {"psnr": r.after.psnr, "ssim": r.after.ssim, "num_gaussians": len(r.gaussians),
                           "per_view": per(r.after)}
@@ -427,6 +430,8 @@ class PlyNVSReport:
                  f"{'':<22}{'as exported':>14}" + (f"{'refined':>14}" if r.after is not None else "")]
         row = lambda lab, a, b: lines.append(f"{lab:<22}{a:>14}" + (f"{b:>14}" if r.after is not None else ""))  # noqa: E731
         row("PSNR (dB)", f"{r.before.psnr:.2f}", f"{r.after.psnr:.2f}" if r.after else "")
+        if r.after_color_alignment is not None:
+            row("PSNR colour-aligned", f"{r.after_color_alignment.psnr:.2f}", "")
         row("SSIM", f"{r.before.ssim:.4f}", f"{r.after.ssim:.4f}" if r.after else "")
         row("Gaussians", f"{r.num_gaussians_before}", f"{len(r.gaussians)}")
         if r.after is not None:

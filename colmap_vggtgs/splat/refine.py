@@ -48,6 +48,7 @@ class RefineSettings:
     """Settings of :func:`refine_map`."""
 
     iters: int = 3000  # 0: only measure the map
+    align_colors: bool = True  # first fit a per-channel gain and offset of the map's colours (see align_colors)
     sh_degree: int = 3  # SH degree reached (raised every gaussians.sh_degree_interval iterations)
     densify: bool = True  # DefaultStrategy clone / split / prune during the first half
     optimize_poses: bool = True
@@ -85,8 +86,10 @@ class RefineSettings:
         interval = g.sh_degree_interval
         return dataclasses.replace(
             g, iters=max(self.iters, 1), sh_degree=max(self.sh_degree, start_degree), renderer="project",
-            projection=self.projection, densify=self.densify, refine_stop=max(self.iters // 2, 1),
-            refine_start=min(g.refine_start, max(self.iters // 4, 1)), reset_every=0,
+            # densify over the first half, at least ~10 rounds: 3000 iterations -> 300..1500 every 100
+            projection=self.projection, densify=self.densify, refine_stop=self.iters // 2 + 1,
+            refine_start=min(g.refine_start, self.iters // 10), reset_every=0,
+            refine_every=max(1, min(g.refine_every, self.iters // 20)),
             lr_means_decay_steps=max(self.iters, 1), max_gaussians=self.max_gaussians, seed=self.seed,
             sh_degree_interval=interval, sh_start=start_degree)
 
@@ -97,6 +100,9 @@ class RefineResult:
 
     before: SplatEvaluation  # held-out views, the map as given
     after: Optional[SplatEvaluation]  # held-out views after the refinement (None: iters 0)
+    after_color_alignment: Optional[SplatEvaluation]  # held-out views after the colour fit alone (None: off)
+    color_gain: list[float]  # [3] applied per channel (1 when off)
+    color_offset: list[float]  # [3]
     gaussians: Gaussians  # refined (the input when iters 0), world frame, CPU
     sh_degree: int
     camera_before: Camera  # at the model's image size
@@ -213,7 +219,16 @@ def refine_map(gaussians: Gaussians, train: Sequence[SplatView], test: Sequence[
                              calib_override=cam_small.params())
     log.info("map as given: %d Gaussians (SH %d), held-out PSNR %.2f dB, SSIM %.4f over %d views", len(gaussians),
              degree, before.psnr, before.ssim, len(test))
-    common = dict(before=before, camera_before=camera, num_gaussians_before=len(gaussians), device=str(device),
+    aligned_ev, gain, offset = None, [1.0] * 3, [0.0] * 3
+    if settings.align_colors:
+        gaussians, gain, offset = align_colors(gaussians, degree, train, cam_small, device,
+                                               projection=settings.projection)
+        aligned_ev = evaluate_splats(gaussians, degree, test, device, renderer="project",
+                                     projection=settings.projection, calib_override=cam_small.params())
+        log.info("colour alignment: gain %s, offset %s; held-out PSNR %.2f -> %.2f dB",
+                 np.round(gain, 3).tolist(), np.round(offset, 3).tolist(), before.psnr, aligned_ev.psnr)
+    common = dict(before=before, after_color_alignment=aligned_ev, color_gain=gain, color_offset=offset,
+                  camera_before=camera, num_gaussians_before=len(gaussians), device=str(device),
                   num_train_views=len(train), num_test_views=len(test))
     if settings.iters == 0:
         return RefineResult(after=None, gaussians=gaussians, sh_degree=degree, camera_after=camera,
@@ -242,3 +257,54 @@ def refine_map(gaussians: Gaussians, train: Sequence[SplatView], test: Sequence[
                         rotation_change_deg=float(rot.mean()),
                         translation_change=float(np.linalg.norm(c_a - c_b, axis=1).mean()),
                         train_seconds=trained.train_seconds, iters=settings.iters, **common)
+
+
+COVERED_ALPHA = 0.9  # pixels the map covers this opaquely enter the colour fit
+
+
+@torch.no_grad()
+def align_colors(gaussians: Gaussians, sh_degree: int, views: Sequence[SplatView], camera: Camera, device, *,
+                 projection: str = "auto", max_views: int = 32) -> tuple[Gaussians, list[float], list[float]]:
+    """Fit ``observed = gain * rendered + offset`` per colour channel (matching means and standard
+    deviations over the pixels the map covers, alpha >= 0.9, in up to ``max_views`` evenly spread
+    views) and fold it into the Gaussians' SH coefficients (DC: ``rgb' = gain rgb + offset``;
+    higher orders scale by gain).
+
+    Why: the submap BA fits the map to exposure-compensated images ``exp(a) I + b`` with every
+    frame's (a, b) free, so a map's colours can sit in another photometric gauge than the images
+    (on the 2-core CPU run of Strecha fountain-P11, exp(a) ~ 0.5). Returns (gaussians, gain [3],
+    offset [3]); the input is not modified.
+    """
+    from ..render import render
+    from .trainer import SH_C0, gaussians_from_params, params_from_gaussians
+
+    device = torch.device(device)
+    step = max(1, len(views) // max_views)
+    params = {k: v.to(device) for k, v in params_from_gaussians(gaussians, sh_degree, "cpu").items()}
+    calib = torch.as_tensor(camera.params(), dtype=torch.float32, device=device)[None]
+    sx = torch.zeros(3, dtype=torch.float64)
+    sy, sxx, syy, n = sx.clone(), sx.clone(), sx.clone(), 0
+    for v in list(views)[::step]:
+        T = torch.as_tensor(v.cam_from_world, dtype=torch.float32, device=device)[None]
+        out = render(gaussians_from_params(params), T, calib, *v.size, sh_degree=sh_degree, projection=projection)
+        m = out.alpha[0] >= COVERED_ALPHA
+        x = out.rgb[0][m].double().cpu()  # [M, 3]
+        y = v.image.to(device)[m].double().cpu()
+        sx += x.sum(0)
+        sy += y.sum(0)
+        sxx += (x * x).sum(0)
+        syy += (y * y).sum(0)
+        n += x.shape[0]
+    if n < 100:
+        log.warning("colour alignment skipped: the map covers only %d pixels opaquely", n)
+        return gaussians, [1.0] * 3, [0.0] * 3
+    # moments, not least squares: a rough map's noise would shrink a regression slope toward 0
+    var_x = (sxx / n - (sx / n) ** 2).clamp_min(1e-8)
+    var_y = (syy / n - (sy / n) ** 2).clamp_min(1e-8)
+    gain = torch.sqrt(var_y / var_x).clamp(0.2, 5.0)  # beyond these it is no exposure difference
+    offset = sy / n - gain * sx / n
+    g = gaussians.detach()
+    gf, of = gain.float(), offset.float()
+    g.sh_dc = ((gf * (0.5 + SH_C0 * g.sh_dc) + of) - 0.5) / SH_C0
+    g.sh_rest = g.sh_rest * gf
+    return g, gain.tolist(), offset.tolist()
