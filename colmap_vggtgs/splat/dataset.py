@@ -142,6 +142,8 @@ def load_colmap_views(model_dir: str | os.PathLike, image_dir: str | os.PathLike
         test_list = [n for n in test_names if n in have]
         train_names = [n for n in names if n not in set(test_names)]
     missing_test = [] if test_names is None else [n for n in test_names if n not in set(names)]
+    if test_names is not None and not test_list:
+        raise InputError(f"none of the {len(test_names)} held-out images is registered in the model in {model_dir}")
     if not train_names or not test_list:
         raise InputError(f"the model in {model_dir} has {len(names)} registered images: too few to hold out every "
                          f"{test_every}-th as a test view and train on the rest (need at least 2)")

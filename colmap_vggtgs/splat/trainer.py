@@ -57,6 +57,7 @@ log = logging.getLogger(__name__)
 SH_C0 = 0.28209479177387814  # Y_0^0: RGB = 0.5 + SH_C0 * dc
 PARAM_NAMES = ("means", "scales", "quats", "opacities", "sh0", "shN")
 LOG_EVERY = 500  # iterations between loss lines in the debug log
+CHECK_EVERY = 100  # iterations between checks that the loss is finite
 
 
 @dataclass
@@ -323,7 +324,6 @@ def train_splats(views: Sequence[SplatView], init: Gaussians, settings: SplatTra
         raise InputError("no training views")
     if renderer == "gsplat" and any(np.any(v.camera.dist() != 0) for v in views):
         raise InputError("the gsplat renderer takes pinhole cameras: train on the undistorted model")
-    torch.manual_seed(settings.seed)  # the strategy's splits draw from torch's generator
     rng = np.random.default_rng(settings.seed)
     geometry = geometry or ViewGeometry(views, device)
     scene_scale = float(scene_scale if scene_scale is not None else camera_extent([v.cam_from_world for v in views]))
@@ -351,47 +351,54 @@ def train_splats(views: Sequence[SplatView], init: Gaussians, settings: SplatTra
     order: list[int] = []
     bar = _progress(settings.iters, desc, progress)
     t0 = time.perf_counter()
-    try:
-        for step in range(settings.iters):
-            if not order:
-                order = rng.permutation(len(views)).tolist()
-            i = order.pop()
-            sh_degree = min(settings.sh_start + step // settings.sh_degree_interval, settings.sh_degree)
-            gt = images[i]
-            rgb, info = render_params(params, geometry.cam_from_world(i), geometry.calib(i), gt.shape[1],
-                                      gt.shape[0], sh_degree, renderer, near=settings.near, far=settings.far,
-                                      projection=settings.projection)
-            densifying = settings.densify and step < settings.refine_stop
-            if densifying:
-                strategy.step_pre_backward(params, optimizers, state, step, info)
-            loss = _loss(rgb, gt[None], settings.lambda_dssim)
-            if not torch.isfinite(loss):
-                raise OptimizationError(f"{desc}: the training loss became {loss.item()} at iteration {step}")
-            loss.backward()
-            t = min(step / settings.lr_means_decay_steps, 1.0)
-            optimizers["means"].param_groups[0]["lr"] = lr["means"] * settings.lr_means_final_factor ** t
-            for opt in optimizers.values():
-                opt.step()
-                opt.zero_grad(set_to_none=True)
-            geometry.step(step)
-            # at the cap the strategy is skipped altogether: no growth, and its statistics keep their length
-            if densifying and (settings.max_gaussians <= 0 or len(params["means"]) < settings.max_gaussians):
-                strategy.step_post_backward(params, optimizers, state, step, info, packed=False)
-            if (settings.densify and settings.reset_every > 0 and step > 0 and step % settings.reset_every == 0
-                    and step < settings.refine_stop):
-                reset_opa(params=params, optimizers=optimizers, state=state, value=settings.prune_opa * 2.0)
-            running += float(loss.detach())
-            if (step + 1) % LOG_EVERY == 0 or step + 1 == settings.iters:
-                n = (step % LOG_EVERY) + 1
-                history.append(running / n)
-                log.debug("%s it %d: loss %.5f, %d Gaussians, SH %d", desc, step + 1, running / n,
-                          len(params["means"]), sh_degree)
-                running = 0.0
-            bar.update(1)
-            if step % 50 == 0:
-                bar.set_postfix(loss=f"{float(loss.detach()):.4f}", n=len(params["means"]))
-    finally:
-        bar.close()
+    # the strategy's splits draw from torch's generator: seed a private copy of it
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        torch.manual_seed(settings.seed)
+        try:
+            for step in range(settings.iters):
+                if not order:
+                    order = rng.permutation(len(views)).tolist()
+                i = order.pop()
+                sh_degree = min(settings.sh_start + step // settings.sh_degree_interval, settings.sh_degree)
+                gt = images[i]
+                rgb, info = render_params(params, geometry.cam_from_world(i), geometry.calib(i), gt.shape[1],
+                                          gt.shape[0], sh_degree, renderer, near=settings.near, far=settings.far,
+                                          projection=settings.projection)
+                densifying = settings.densify and step < settings.refine_stop
+                if densifying:
+                    strategy.step_pre_backward(params, optimizers, state, step, info)
+                loss = _loss(rgb, gt[None], settings.lambda_dssim)
+                # checked every CHECK_EVERY iterations: a per-iteration test would sync the GPU each time
+                if step % CHECK_EVERY == 0 and not torch.isfinite(loss):
+                    raise OptimizationError(f"{desc}: the training loss became {loss.item()} at iteration {step}")
+                loss.backward()
+                t = min(step / settings.lr_means_decay_steps, 1.0)
+                optimizers["means"].param_groups[0]["lr"] = lr["means"] * settings.lr_means_final_factor ** t
+                for opt in optimizers.values():
+                    opt.step()
+                    opt.zero_grad(set_to_none=True)
+                geometry.step(step)
+                # at the cap the strategy is skipped altogether: no growth, and its statistics keep their length
+                if densifying and (settings.max_gaussians <= 0 or len(params["means"]) < settings.max_gaussians):
+                    strategy.step_post_backward(params, optimizers, state, step, info, packed=False)
+                if (settings.densify and settings.reset_every > 0 and step > 0 and step % settings.reset_every == 0
+                        and step < settings.refine_stop):
+                    reset_opa(params=params, optimizers=optimizers, state=state, value=settings.prune_opa * 2.0)
+                running = running + loss.detach()
+                if (step + 1) % LOG_EVERY == 0 or step + 1 == settings.iters:
+                    n = (step % LOG_EVERY) + 1
+                    mean = float(running) / n
+                    if not np.isfinite(mean):
+                        raise OptimizationError(f"{desc}: the training loss became {mean} by iteration {step}")
+                    history.append(mean)
+                    log.debug("%s it %d: loss %.5f, %d Gaussians, SH %d", desc, step + 1, mean,
+                              len(params["means"]), sh_degree)
+                    running = 0.0
+                bar.update(1)
+                if step % 50 == 0 and not bar.disable:
+                    bar.set_postfix(loss=f"{float(loss.detach()):.4f}", n=len(params["means"]))
+        finally:
+            bar.close()
     if device.type == "cuda":
         torch.cuda.synchronize(device)
     seconds = time.perf_counter() - t0
