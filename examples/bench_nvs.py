@@ -139,7 +139,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenes", nargs="+", default=["fountain", "fr3_office", "fr1_rpy"])
-    p.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
+    p.add_argument("--data", type=Path, default=next((d for d in (ROOT.parent / "shared" / "data", ROOT / "shared" / "data")
+                                                      if d.is_dir()), ROOT.parent / "shared" / "data"),
+                   help="the shared data folder (default ../shared/data, else ./shared/data)")
     p.add_argument("--work", type=Path, default=Path("/tmp/bench_nvs"), help="run folders and logs")
     p.add_argument("--out", action="append", default=[], metavar="SCENE=OUT",
                    help="use an existing run folder for a scene instead of reconstructing (repeatable)")

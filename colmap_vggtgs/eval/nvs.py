@@ -311,8 +311,13 @@ def _other_model(key: str, out_dir: Path, names: list[str], test_names: list[str
         from ..exporters.compare import _name_timestamps, load_gt_poses
         from ..io.images import image_size
 
-        stamps = _name_timestamps(out_dir, ours_rec) if settings.gt.suffix.lower() != ".json" else \
-            {n: float("nan") for n in names}
+        if settings.gt.suffix.lower() == ".json":
+            stamps = {n: float("nan") for n in names}  # matched by name
+        else:  # OUT/trajectory.tum rows are in the image-id order of OUT/sparse/0
+            from ..splat.dataset import read_model
+
+            sparse = out_dir / "sparse" / "0"
+            stamps = _name_timestamps(out_dir, read_model(sparse) if sparse.is_dir() else ours_rec)
         poses = load_gt_poses(settings.gt, stamps, association=settings.gt_timestamps)
         poses = {n: T for n, T in poses.items() if T is not None}
         if len(poses) < 2:
