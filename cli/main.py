@@ -19,6 +19,8 @@ from colmap_vggtgs.config import (DeviceName, ExportCameraModel, PresetName, Set
                                    parse_set_items)
 from colmap_vggtgs.errors import ColmapVggtgsError, InputError
 
+from . import nvs as _nvs
+
 log = logging.getLogger("colmap_vggtgs")
 
 
@@ -91,6 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--gt", type=Path, help="ground-truth trajectory (TUM) to score both")
     c.add_argument("--gt-calib", type=Path, help="ground-truth calibration JSON to score both")
     c.add_argument("--gt-timestamps", choices=["stamp", "index"], default="stamp")
+    _nvs.add_parser(sub)
     return p
 
 
@@ -211,7 +214,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 2
     _setup_console_logging(getattr(args, "verbose", False))
     try:
-        return {"reconstruct": _cmd_reconstruct, "evaluate": _cmd_evaluate, "compare": _cmd_compare}[args.command](args)
+        return {"reconstruct": _cmd_reconstruct, "evaluate": _cmd_evaluate, "compare": _cmd_compare,
+                "nvs": _nvs.run}[args.command](args)
     except ColmapVggtgsError as e:
         print(f"error: {_one_line(str(e))}", file=sys.stderr)
         return e.exit_code

@@ -127,7 +127,7 @@ def _shared_camera(rec, cam_ids: dict[str, int]) -> Camera:
     return colmap_camera_to_ours(rec.cameras[int(ids[np.argmax(counts)])])
 
 
-def _name_timestamps(out_dir: Path, rec) -> dict[str, float]:
+def name_timestamps(out_dir: Path, rec) -> dict[str, float]:
     """Image name -> timestamp in image-id (= frame) order: OUT/trajectory.tum rows are in that
     order; without it the file stem as a number (NaN when it is none)."""
     names_by_id = [rec.images[i].name for i in sorted(rec.images.keys())]
@@ -390,7 +390,7 @@ def compare_with_colmap(out_dir: str | os.PathLike, images_dir: str | os.PathLik
         result["calibration_vs_gt"] = {"ours": calibration_errors(ours_cam, ref),
                                        "colmap": calibration_errors(col_cam, ref) if col_cam else None}
     if gt is not None:
-        gt_poses = load_gt_poses(gt, _name_timestamps(out_dir, ours_rec), association=gt_timestamps)
+        gt_poses = load_gt_poses(gt, name_timestamps(out_dir, ours_rec), association=gt_timestamps)
         result["poses_vs_gt"] = {"num_gt": len(gt_poses), "ours": pose_agreement(ours_poses, gt_poses),
                                  "colmap": pose_agreement(col_poses, gt_poses)}
     result["table"] = format_comparison(result)

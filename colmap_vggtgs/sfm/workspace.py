@@ -212,6 +212,21 @@ def verified_pair_counts(ws: Workspace) -> dict[tuple[int, int], int]:
     return out
 
 
+@contextmanager
+def quiet_colmap():
+    """COLMAP's log lines at errors only while the block runs (unless COLMAP_VGGTGS_COLMAP_LOG is
+    set); the level is the process's, so it holds for COLMAP work on other threads too."""
+    import pycolmap
+
+    old = pycolmap.logging.minloglevel
+    if not os.environ.get("COLMAP_VGGTGS_COLMAP_LOG"):
+        pycolmap.logging.minloglevel = 2
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = old
+
+
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 _GLOG_LINE = re.compile(r"^[IWEF]\d{8} ")
 
