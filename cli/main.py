@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Optional, Sequence, get_args
 
 # light (dataclasses and the error classes): --help stays instant
-from colmap_vggtgs.config import (DeviceName, ExportCameraModel, PresetName, Settings, UserFrontendKind,
+from colmap_vggtgs.config import (DeviceName, ExportCameraModel, InputKind, PresetName, Settings, UserFrontendKind,
                                    parse_set_items)
 from colmap_vggtgs.errors import ColmapVggtgsError, InputError
 
@@ -56,6 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("out", type=Path, help="output run folder")
     r.add_argument("--overwrite", action="store_true", help="replace an existing run in OUT")
     r.add_argument("--resume", action="store_true", help="continue an interrupted run in OUT")
+    r.add_argument("--input-kind", choices=get_args(InputKind),
+                   help="photos: one SfM registers every image; video: keyframes and submaps chained in time; "
+                        "auto (default): from capture times, the number of images and their motion")
     r.add_argument("--frontend", choices=get_args(UserFrontendKind), help="prior provider (default auto)")
     r.add_argument("--vggt-weights", type=Path, help="VGGT-1B checkpoint (model.pt or model.safetensors)")
     r.add_argument("--camera-model", choices=get_args(ExportCameraModel),
@@ -114,6 +117,7 @@ def _settings_from_args(args):
     put(None, "seed", args.seed)
     put("input", "max_size", args.max_size)
     if args.command == "reconstruct":
+        put("input", "kind", args.input_kind)
         put("input", "video_fps", args.video_fps)
         put("input", "stride", args.stride)
         put("input", "max_frames", args.max_frames)

@@ -31,6 +31,8 @@ RenderBackend = Literal["auto", "gsplat", "torch", "torch-ops"]
 LoopLoss = Literal["huber", "cauchy"]
 TrackingOptimizer = Literal["adam", "lbfgs"]
 ExportCameraModel = Literal["OPENCV", "FULL_OPENCV"]
+InputKind = Literal["auto", "photos", "video"]
+PrincipalPointMode = Literal["auto", "on", "off"]
 
 
 @dataclass
@@ -40,8 +42,12 @@ class InputSettings:
     stride: int = 1  # keep every n-th frame of a folder or video
     max_frames: int = 0  # stop after this many frames (0: all)
     allow_mixed_sizes: bool = False  # resize frames of other sizes to the first frame's size
+    # photos: one global SfM registers every image (sfm section); video: keyframes, windows,
+    # submaps chained in time; auto: decided from capture times, size and motion (input_kind.py)
+    kind: InputKind = "auto"
 
     def validate(self) -> None:
+        _check_choice(self.kind, InputKind, "input.kind")
         _check(self.max_size >= 0, "input.max_size must be >= 0")
         _check(self.stride >= 1, "input.stride must be >= 1")
         _check(self.video_fps is None or self.video_fps > 0, "input.video_fps must be > 0")
@@ -342,11 +348,55 @@ class ExportSettings:
     copy_images: bool = False  # copy frames into OUT/images instead of linking
     per_submap_cameras: bool = False  # one COLMAP camera per submap instead of one shared
     undistorted: bool = True  # write OUT/undistorted for the original 3DGS code
-    max_points: int = 100_000  # cap on points3D
+    max_points: int = 100_000  # cap on points3D (Gaussian-centre points, when measured tracks are off or fail)
     min_point_opacity: float = 0.5
+    # points3D of a video from measured tracks: SIFT on every frame, matched with the neighbouring
+    # keyframes, triangulated with the final poses and camera (held); off: Gaussian centres
+    measured_tracks: bool = True
+    track_features: int = 4096  # SIFT features per frame for the tracks (at the input resolution)
+    track_neighbours: int = 5  # each keyframe matched with this many following keyframes
+    track_partners: int = 2  # each other frame matched with this many keyframes on either side
 
     def validate(self) -> None:
         _check_choice(self.camera_model, ExportCameraModel, "export.camera_model")
+        _check(self.track_features >= 100 and self.track_neighbours >= 1 and self.track_partners >= 1,
+               "export.track_features must be >= 100, track_neighbours and track_partners >= 1")
+
+
+@dataclass
+class SfMSettings:
+    """Photo collections (``input.kind`` photos): one COLMAP SfM over every photo, then the final
+    adjustment of the camera (one focal, k1, k2, the principal point under a prior at the image
+    centre) with every pose and point (colmap_vggtgs/sfm)."""
+
+    max_image_size: int = 3200  # longest side SIFT and the SfM work at (px; COLMAP's own cap); 0: the input size
+    max_features: int = 8192  # SIFT features per photo (COLMAP's default)
+    exhaustive_up_to: int = 30  # match all pairs up to this many photos, else retrieval pairs
+    retrieval_neighbours: int = 20  # ... each photo with its this many most similar ones (VLAD)
+    sequential_neighbours: int = 3  # ... and with its neighbours in file order
+    camera_model: ColmapCameraModel = "SIMPLE_RADIAL"  # the mapper's model (COLMAP's default), refined as RADIAL after
+    min_registered: float = 0.5  # fail when fewer than this share of the photos registers in one model
+    principal_point: PrincipalPointMode = "auto"  # auto: estimated under a prior at the centre; on: free; off: centre
+    principal_point_prior: float = 0.02  # standard deviation of that prior (fraction of the longer side)
+    rounds: int = 2  # re-triangulate, filter and adjust this many times after the calibration
+    filter_max_reprojection_error: float = 4.0  # drop observations beyond this after each adjustment (px)
+    filter_min_tri_angle: float = 1.5  # ... and points seen under a smaller triangulation angle (deg)
+    max_iterations: int = 100  # Ceres iterations per adjustment
+    loss_scale: float = 1.0  # soft-L1 robust loss scale of the adjustment (px)
+
+    def validate(self) -> None:
+        _check(self.loss_scale > 0, "sfm.loss_scale must be > 0")
+        _check(self.max_image_size >= 0 and self.max_features >= 100,
+               "sfm.max_image_size must be >= 0 and sfm.max_features >= 100")
+        _check(self.exhaustive_up_to >= 2 and self.retrieval_neighbours >= 1 and self.sequential_neighbours >= 0,
+               "sfm.exhaustive_up_to must be >= 2, retrieval_neighbours >= 1, sequential_neighbours >= 0")
+        _check_choice(self.camera_model, ColmapCameraModel, "sfm.camera_model")
+        _check(0 < self.min_registered <= 1, "sfm.min_registered must be in (0, 1]")
+        _check_choice(self.principal_point, PrincipalPointMode, "sfm.principal_point")
+        _check(0 < self.principal_point_prior < 1, "sfm.principal_point_prior must be in (0, 1)")
+        _check(self.rounds >= 0 and self.max_iterations >= 1, "sfm.rounds must be >= 0, max_iterations >= 1")
+        _check(self.filter_max_reprojection_error > 0 and self.filter_min_tri_angle >= 0,
+               "sfm.filter_max_reprojection_error must be > 0 and filter_min_tri_angle >= 0")
 
 
 @dataclass
@@ -365,6 +415,7 @@ class Settings:
     loops: LoopSettings = field(default_factory=LoopSettings)
     pose_graph: PoseGraphSettings = field(default_factory=PoseGraphSettings)
     global_ba: GlobalBASettings = field(default_factory=GlobalBASettings)
+    sfm: SfMSettings = field(default_factory=SfMSettings)
     tracking: TrackingSettings = field(default_factory=TrackingSettings)
     export: ExportSettings = field(default_factory=ExportSettings)
 

@@ -17,12 +17,14 @@ from .camera import Camera
 from .camera_fit import consensus_camera, refit_camera
 from .config import Settings
 from .geometry import Sim3
+from .sfm.model import SparseModel
 from .io.atomic import atomic_write_json
 from . import runfolder
 from .exporters.calibration import write_calibration
 from .exporters.colmap_model import colmap_frames_model, write_colmap_model
 from .exporters.images import link_images
 from .exporters.ply import write_gaussians_ply
+from .exporters.sparse_model import write_sparse_model
 from .exporters.report import make_summary, report_figures, write_report
 from .exporters.trajectory import write_trajectories
 from .exporters.undistort import UndistortedWriter
@@ -72,18 +74,26 @@ class ExportStart:
 
 
 def start_export(out_dir: Path, frames: list[Frame], submaps: list[SubmapResult], settings: Settings,
-                 original_size: tuple[int, int], load_image: Callable, events: list[dict]) -> ExportStart:
+                 original_size: tuple[int, int], load_image: Callable, events: list[dict],
+                 sparse: Optional[SparseModel] = None) -> ExportStart:
     """The export's first part, which depends on the submaps' cameras and not on the poses:
     the shared camera, ``OUT/images``, and the undistorted images, warped by COLMAP on a
     background thread (the undistorted model follows ``OUT/sparse/0`` in :func:`export_run`).
+    ``sparse``: the final adjustment's model, whose camera is the one exported (else the
+    submaps' consensus).
 
     The pipeline calls it once the bundle adjustments are done on a GPU run, so the warping
     uses the CPU cores that the alignment and the tracking leave idle."""
     ex = settings.export
     model = ex.camera_model
-    camera, refit_rms = export_camera(submaps, model)
+    if sparse is not None:  # the camera of the adjustment that posed the frames (RADIAL: exact in OPENCV)
+        camera, refit_rms = sparse.camera.scaled(submaps[0].camera.width, submaps[0].camera.height), 0.0
+    else:
+        camera, refit_rms = export_camera(submaps, model)
     link_images(out_dir, frames, copy=ex.copy_images, load_image=load_image)
-    if ex.per_submap_cameras:
+    if sparse is not None:
+        cam_arg, assignment = sparse.camera.scaled(*original_size), None
+    elif ex.per_submap_cameras:
         cams = []
         for s in submaps:
             c = s.camera
@@ -96,19 +106,33 @@ def start_export(out_dir: Path, frames: list[Frame], submaps: list[SubmapResult]
     if ex.undistorted:  # it takes longest (on 2 cores it is the export's critical path)
         # the undistorted images depend on the cameras alone: the poses are placeholders here
         # (write_colmap_model checks the real ones; the model written is the final one)
-        placeholder = np.broadcast_to(np.eye(4), (len(frames), 4, 4))
-        frames_model = colmap_frames_model(frames, placeholder, cam_arg, original_size, ex,
+        in_model = frames if sparse is None else model_frames(frames, sparse)
+        placeholder = np.broadcast_to(np.eye(4), (len(in_model), 4, 4))
+        frames_model = colmap_frames_model(in_model, placeholder, cam_arg, original_size, ex,
                                            camera_assignment=assignment)
         undistort = _start_undistorted(out_dir, frames_model, events)
     return ExportStart(camera, refit_rms, cam_arg, assignment, undistort)
+
+
+def model_frames(frames: Sequence[Frame], sparse: SparseModel) -> list[Frame]:
+    """The frames of ``frames`` that the model registered (the images of ``OUT/sparse/0``)."""
+    registered = set(sparse.registered)
+    return [f for f in frames if f.index in registered]
 
 
 def export_run(*, out_dir: Path, input_path: Path, frames: list[Frame], load_image: Callable,
                submaps: list[SubmapResult], world_from_submap: list[Sim3], cam_from_world: np.ndarray,
                keyframe_indices: list[int], settings: Settings, events: list[dict], align_report: dict,
                timings: dict, elapsed: float, device: str, original_size: tuple[int, int],
-               frontend: str = "", started: Optional[ExportStart] = None) -> dict[str, Any]:
+               frontend: str = "", started: Optional[ExportStart] = None,
+               sparse: Optional[SparseModel] = None, input_kind: str = "video") -> dict[str, Any]:
     """Write the model, PLY, undistorted set, images, trajectories, calibration and report.
+
+    ``frames``/``cam_from_world``: every frame with a pose (the trajectories); ``sparse``: the
+    final adjustment's model (camera, the poses of the frames it registered, measured tracks),
+    written as ``OUT/sparse/0``; without it every frame is an image of the model and the points3D
+    are the Gaussian centres the keyframes see
+    (:func:`~colmap_vggtgs.exporters.colmap_model.write_colmap_model`).
 
     The undistorted images depend on the cameras alone, so COLMAP warps them on a background
     thread (its own C++ threads, the interpreter lock released) from the moment ``OUT/images``
@@ -121,9 +145,11 @@ def export_run(*, out_dir: Path, input_path: Path, frames: list[Frame], load_ima
     ex = settings.export
     model = ex.camera_model
     if started is None:
-        started = start_export(out_dir, frames, submaps, settings, original_size, load_image, events)
+        started = start_export(out_dir, frames, submaps, settings, original_size, load_image, events, sparse)
     camera, refit_rms, undistort = started.camera, started.refit_rms, started.undistort
     cam_arg, assignment = started.cameras, started.assignment
+    if sparse is not None:  # the camera written is the model's (calibration.json and the summary too)
+        camera = sparse.camera.scaled(camera.width, camera.height)
 
     try:
         # Keyframes observe the points3D (each with the depth rendered by the submap that posed it).
@@ -131,7 +157,7 @@ def export_run(*, out_dir: Path, input_path: Path, frames: list[Frame], load_ima
         for k, s in enumerate(submaps):
             for local, fi in enumerate(s.frame_indices):
                 owner.setdefault(int(fi), (k, local))
-        kf = [i for i in keyframe_indices if i in owner]
+        kf = [i for i in keyframe_indices if i in owner or sparse is not None]
         write_trajectories(out_dir, frames, cam_from_world, kf)
 
         loops = align_report.get("loops", [])
@@ -148,16 +174,21 @@ def export_run(*, out_dir: Path, input_path: Path, frames: list[Frame], load_ima
         parts, depth_of = [], {}
         for k, (s, G) in enumerate(zip(submaps, world_from_submap)):
             parts.append(s.gaussians.transformed(G.s, G.R, G.t))
+            if sparse is not None:
+                continue  # the points3D come from the model's tracks, not from rendered depth
             depth = s.depth
             for i in kf:
                 if owner[i][0] == k:
                     depth_of[i] = depth[owner[i][1]] * G.s
         gaussians_world = Gaussians.concatenate(parts) if parts else None
-        depths = np.stack([depth_of[i] for i in kf])
 
-        info = write_colmap_model(out_dir, frames, cam_from_world, cam_arg, gaussians_world,
-                                  image_size=original_size, settings=ex, camera_assignment=assignment,
-                                  keyframe_indices=kf, keyframe_depths=depths, seed=settings.seed)
+        if sparse is not None:
+            info = write_sparse_model(out_dir, sparse, frames, original_size, camera_model=model, text=ex.text)
+        else:
+            depths = np.stack([depth_of[i] for i in kf])
+            info = write_colmap_model(out_dir, frames, cam_from_world, cam_arg, gaussians_world,
+                                      image_size=original_size, settings=ex, camera_assignment=assignment,
+                                      keyframe_indices=kf, keyframe_depths=depths, seed=settings.seed)
         if undistort is not None:
             undistort.model_written(info.path, num_images=info.num_images, num_points3D=info.num_points3D)
         if gaussians_world is not None:
@@ -191,7 +222,9 @@ def export_run(*, out_dir: Path, input_path: Path, frames: list[Frame], load_ima
                             "world_from_submap": [
                                 {"submap": int(sub.index), "s": float(G.s), "R": np.asarray(G.R).tolist(),
                                  "t": np.asarray(G.t).tolist()} for sub, G in zip(submaps, world_from_submap)]}
-    summary["export"] = {"camera_refit_rms_px": refit_rms, "image_size": list(original_size)}
+    summary["export"] = {"camera_refit_rms_px": refit_rms, "image_size": list(original_size),
+                         "points3D": "measured tracks" if sparse is not None else "Gaussian centres"}
+    summary["input_kind"] = input_kind
     write_report(out_dir, summary, figures)
     atomic_write_json(out_dir / "summary.json", summary)
     runfolder.update_state(out_dir, timings={**timings, "total": elapsed}, frontend=frontend)

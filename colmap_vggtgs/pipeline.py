@@ -1,16 +1,26 @@
 """The pipeline: :func:`reconstruct` runs the stages of VGGT-GS SLAM one after the other.
 
-==============  ============================================  =====================================
-stage           call                                          artefact
-==============  ============================================  =====================================
-1. frames       :func:`~colmap_vggtgs.io.read_frames`          ``FrameSource``: frames, loaders
-2. windows      :func:`select_windows`                         ``WindowFeed``: keyframes, S+O windows
-3. submaps      :class:`~colmap_vggtgs.runtime.SubmapScheduler`  submaps: prior + joint BA per window
-4. alignment    :func:`align_submaps`                          ``world_from_submap``: GNA, loops, pose graph
-4b. global BA   :func:`adjust_globally` (``global_ba.enabled``)  re-anchored submaps, adjusted keyframes
-5. tracking     :func:`track_all_frames`                       ``cam_from_world`` of every frame
-6. export       :func:`~colmap_vggtgs.export.export_run`       the run folder and its summary
-==============  ============================================  =====================================
+==============  ================================================  =================================
+stage           call                                              artefact
+==============  ================================================  =================================
+1. frames       :func:`~colmap_vggtgs.io.read_frames`              ``FrameSource``: frames, loaders
+   input kind   :func:`input_kind`                                 photos or video
+2. windows      video: :func:`select_windows`                      ``WindowFeed``: keyframes, S+O windows
+                photos: :func:`map_photo_set`, :func:`photo_windows`  one SfM model; covisible windows
+3. submaps      :class:`~colmap_vggtgs.runtime.SubmapScheduler`      submaps: prior + joint BA per window
+4. alignment    video: :func:`align_submaps`                       ``world_from_submap``: GNA, loops, pose graph
+                photos: the model's frame                          (exact)
+4b. global BA   :func:`adjust_globally` (``global_ba.enabled``)      re-anchored submaps, adjusted keyframes
+5. tracking     video: :func:`track_all_frames`                    ``cam_from_world`` of every frame
+5b. tracks      video: :func:`measure_tracks`                      the exported model: measured tracks
+6. export       :func:`~colmap_vggtgs.export.export_run`           the run folder and its summary
+==============  ================================================  =================================
+
+A photo collection (``input.kind``; :mod:`colmap_vggtgs.input_kind`) is registered by one global
+SfM (:mod:`colmap_vggtgs.sfm`): its camera, poses and tracks are what is exported, and its
+submaps' Gaussians are fitted with those poses and that camera held. A video's submaps are
+chained in time and aligned; its exported model takes the final poses and camera, with points3D
+triangulated from SIFT matches over every frame.
 
 Each call takes the artefacts before it and returns its own. What runs alongside what (BA
 worker processes, Ray, the alignment prefetch, tracking ahead on a GPU, the GPU warm-up) lives
@@ -36,14 +46,19 @@ from .align.global_ba import refine_submap_transforms
 from .align.sequence import AlignmentPrefetch, align_sequence
 from .config import Settings, settings_for_device
 from .errors import InputError, OptimizationError
-from .export import export_run, shared_camera, start_export
+from .camera import Camera
+from .export import export_camera, export_run, shared_camera, start_export
 from .frontend import Frontend, make_frontend
 from .geometry import Sim3
+from .input_kind import InputKind, detect_input_kind
 from .io import FrameSource, read_frames
 from .keyframes import iter_keyframes
 from .runtime.executors import Executor, LocalProcessExecutor, local_processes, make_executor
 from .runtime.progress import Progress, Timer, WarmUp, run_log
 from .runtime.scheduler import SubmapScheduler
+from .sfm import SparseModel, map_photos
+from .sfm.priors import ModelPriors, covisible_windows
+from .sfm.sequence import SequenceAdjustSettings, triangulate_sequence
 from .submaps import WindowFeed, make_windows
 from .tracking import InteriorTracker, follow_keyframes, keyframe_poses_from_submaps, track_frames
 from .types import Frame, SubmapResult
@@ -103,14 +118,26 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         with timer.stage("read_frames"):
             source = read_frames(input_path, settings.input)
         frames = source.frames
+        kind = input_kind(source, settings, frontend)
+        runfolder.update_state(out_dir, input_kind=kind)
         executor = running.enter_context(closing(start_executor(settings, device, source, out_dir, resume,
                                                                 workers, ray_address)))
         warm = start_warm_up(settings, device, source, executor)
         log.info("%d frames from %s at working resolution %dx%d", len(frames), input_path, *source.size)
 
-        # 2. keyframes and windows
-        feed = running.enter_context(closing(select_windows(frames, source, settings, out_dir, resume, progress,
-                                                            timer)))
+        # 2. windows: keyframes in time (a video), or one SfM of every photo and windows of
+        # photos that see the same points (photos: the submaps need no alignment then)
+        sparse: Optional[SparseModel] = None
+        if kind == "photos":
+            runfolder.update_state(out_dir, stage="sfm")
+            with timer.stage("sfm"):
+                sparse = map_photo_set(frames, source, settings, out_dir, resume, progress)
+            feed = photo_windows(sparse, settings)
+            frontend = ModelPriors(sparse, source.size)
+            settings = settings_for_photos(settings)
+        else:
+            feed = running.enter_context(closing(select_windows(frames, source, settings, out_dir, resume,
+                                                                progress, timer)))
         runfolder.update_state(out_dir, stage="submaps", num_frames=len(frames))
         if warm is not None and not isinstance(executor, LocalProcessExecutor):
             warm.join(timer)  # what is left of it after frames and keyframes
@@ -133,46 +160,67 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
                                         "the frontend failed on every window")
             # On a GPU the export's pose-free first part (OUT/images, the undistorted images warped
             # on COLMAP's threads) runs on the CPU cores that alignment and tracking leave idle.
+            export_frames = frames if sparse is None else [frames[i] for i in sparse.registered]
             started = None
-            if device.type == "cuda":
+            # (not when a global BA will refine the camera the undistortion depends on)
+            camera_final = sparse is not None or not (settings.global_ba.enabled
+                                                      and settings.global_ba.refine_calibration)
+            if device.type == "cuda" and camera_final:
                 with timer.stage("export_start"):
                     started = running.enter_context(closing(start_export(
-                        out_dir, frames, submaps, settings, tuple(source.original_size), source.load_original,
-                        events)))
+                        out_dir, export_frames, submaps, settings, tuple(source.original_size),
+                        source.load_original, events, sparse)))
 
-            # 4. alignment, loops, pose graph
+            # 4. alignment, loops, pose graph (photos: the model's frame, exactly)
             if warm is not None:
                 warm.join(timer)
             runfolder.update_state(out_dir, stage="alignment")
             with timer.stage("alignment"):
-                world_from_submap, align_report = align_submaps(submaps, source, settings, device, frontend_name,
-                                                                frontend, prefetch)
+                if sparse is None:
+                    world_from_submap, align_report = align_submaps(submaps, source, settings, device,
+                                                                    frontend_name, frontend, prefetch)
+                else:
+                    world_from_submap = [frontend.world_from_submap(sm.frame_indices) for sm in submaps]
+                    align_report = {"photos": sparse.report}
         timer.timings["alignment_prefetch_task_total"] = prefetch.busy_seconds
         adjusted: dict[int, np.ndarray] = {}
-        if settings.global_ba.enabled:
+        if settings.global_ba.enabled and sparse is None:
             runfolder.update_state(out_dir, stage="global_ba")
             with timer.stage("global_ba"):
                 world_from_submap, adjusted = adjust_globally(submaps, world_from_submap, source, settings,
                                                               align_report, feed.keyframes)
 
-        # 5. every frame's pose
+        # 5. every frame's pose (photos: the model's, every photo registered)
         runfolder.update_state(out_dir, stage="tracking")
         with timer.stage("tracking"):
             interior = tracker.finish(timer)
-            cam_from_world, kf_cam_from_world, kf_indices = track_all_frames(
-                frames, source, submaps, world_from_submap, settings, device, progress, interior, adjusted)
+            if sparse is None:
+                cam_from_world, kf_cam_from_world, kf_indices = track_all_frames(
+                    frames, source, submaps, world_from_submap, settings, device, progress, interior, adjusted)
+                export_frames = frames
+            else:
+                poses = sparse.cam_from_world()
+                cam_from_world = np.stack([poses[f.index] for f in export_frames])
+                kf_indices = list(range(len(export_frames)))
+
+        # 5b. a video's points3D: measured tracks over every frame, with its final poses and camera
+        if sparse is None and settings.export.measured_tracks:
+            runfolder.update_state(out_dir, stage="tracks")
+            with timer.stage("tracks"):
+                sparse = measure_tracks(frames, source, submaps, world_from_submap, cam_from_world, kf_indices,
+                                        settings, align_report, events)
 
         # 6. export
         runfolder.update_state(out_dir, stage="export")
         with timer.stage("export"):
-            summary = export_run(out_dir=out_dir, input_path=input_path, frames=frames,
+            summary = export_run(out_dir=out_dir, input_path=input_path, frames=export_frames,
                                  load_image=source.load_original, submaps=submaps,
                                  world_from_submap=world_from_submap, cam_from_world=cam_from_world,
                                  keyframe_indices=kf_indices, settings=settings, events=events,
                                  align_report=align_report, timings=timer.timings,
                                  elapsed=time.perf_counter() - t_start, device=str(device),
                                  original_size=tuple(source.original_size), frontend=frontend_name or "",
-                                 started=started)
+                                 started=started, sparse=sparse, input_kind=kind)
         if timer.cuda:
             runfolder.update_state(out_dir, gpu_peak_mib=timer.gpu_peak_mib)
         runfolder.mark_complete(out_dir)
@@ -205,6 +253,96 @@ def start_warm_up(settings: Settings, device: torch.device, source: FrameSource,
     if not isinstance(executor, LocalProcessExecutor):
         warm.start()
     return warm
+
+
+def input_kind(source: FrameSource, settings: Settings, frontend: Optional[Frontend] = None) -> InputKind:
+    """``input.kind``, or for ``auto`` what :func:`~colmap_vggtgs.input_kind.detect_input_kind`
+    finds; a frontend passed in makes window priors, so ``auto`` is then a video."""
+    kind, why = settings.input.kind, "input.kind"
+    if kind == "auto":
+        kind, why = ("video", "a frontend was passed in") if frontend is not None else \
+            detect_input_kind(source, settings.keyframes)
+    log.info("input: %s (%s)", kind, why)
+    return kind
+
+
+def map_photo_set(frames: list[Frame], source: FrameSource, settings: Settings, out_dir: Path, resume: bool,
+                  progress: bool) -> SparseModel:
+    """One SfM of every photo (``OUT/sfm``; reused when resuming a run that saved it)."""
+    folder = out_dir / "sfm"
+    if resume and (folder / "model.json").is_file():
+        try:
+            model = SparseModel.load(folder)
+            if set(model.frame_of_image.values()) <= {f.index for f in frames}:
+                log.info("resume: the photo SfM from %s (%d photos registered)", folder, len(model.registered))
+                return model
+        except Exception as e:  # a damaged model is recomputed, not fatal
+            log.warning("the photo SfM in %s could not be loaded (%s); recomputing it", folder, e)
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix=".sfm-", dir=out_dir) as work, \
+            Progress(progress, 5, "photo SfM") as bar:
+        model = map_photos(frames, source, settings.sfm, Path(work), progress=bar.update, seed=settings.seed)
+    model.save(folder)
+    return model
+
+
+def photo_windows(model: SparseModel, settings: Settings) -> WindowFeed:
+    """The registered photos in windows of at most ``windows.size`` that see the same points."""
+    windows = covisible_windows(model, settings.windows.size, min_size=2)
+    feed = WindowFeed(windows)
+    feed.keyframes = sorted(model.registered)
+    log.info("%d photos registered in %d window(s) of sizes %s", len(model.registered), len(windows),
+             [len(w) for w in windows])
+    return feed
+
+
+def settings_for_photos(settings: Settings) -> Settings:
+    """The Gaussian BA of a photo collection holds the poses and the camera of the SfM model
+    (the exported ones): the splats are fitted to the model that is written."""
+    return settings.merged({"ba": {"refine_poses": "off", "optimize_calibration": False,
+                                   "optimize_distortion": False},
+                            "gna": {"enabled": False}, "loops": {"enabled": False}})
+
+
+def video_camera(submaps: list[SubmapResult], settings: Settings, align_report: dict) -> Camera:
+    """The camera a video exports, at the input resolution: the global BA's when it refined one
+    (the camera its keyframe poses were adjusted with), else the submaps' consensus refit to
+    ``export.camera_model``."""
+    gba = align_report.get("global_ba") or {}
+    cam = gba.get("camera") if gba.get("ran") and settings.global_ba.refine_calibration else None
+    if cam:
+        return Camera.from_colmap(cam["model"], int(cam["width"]), int(cam["height"]), cam["params"])
+    camera, _ = export_camera(submaps, settings.export.camera_model)
+    return camera
+
+
+def measure_tracks(frames: list[Frame], source: FrameSource, submaps: list[SubmapResult],
+                   world_from_submap: list[Sim3], cam_from_world: np.ndarray, keyframe_indices: list[int],
+                   settings: Settings, align_report: dict, events: list[dict]) -> Optional[SparseModel]:
+    """The exported model of a video: every frame's final pose and the exported camera, with
+    points3D triangulated from SIFT matches (:func:`~colmap_vggtgs.sfm.sequence.triangulate_sequence`).
+    None, with a warning, when nothing triangulates (the points3D are then Gaussian centres)."""
+    import tempfile
+
+    ex = settings.export
+    camera = video_camera(submaps, settings, align_report).scaled(*source.original_size)
+    poses = {int(f.index): cam_from_world[k] for k, f in enumerate(frames)}
+    kf = {int(i): poses[int(i)] for i in keyframe_indices}
+    from .align.global_ba import keyframe_pairs
+
+    pairs = keyframe_pairs(kf, ex.track_neighbours, 0, 1.0, camera, {})
+    st = SequenceAdjustSettings(max_features=ex.track_features, frame_partners=ex.track_partners,
+                                seed=settings.seed)
+    try:
+        with tempfile.TemporaryDirectory(prefix="colmap_vggtgs_tracks_") as work:
+            model = triangulate_sequence(frames, source, poses, camera, sorted(kf), pairs, st, Path(work))
+    except Exception as e:  # noqa: BLE001 - the Gaussian-centre points remain as a fallback
+        log.warning("measured tracks failed (%s: %s); points3D are Gaussian centres", type(e).__name__, e)
+        events.append({"kind": "tracks_failed", "message": str(e)})
+        return None
+    align_report["tracks"] = model.report
+    return model
 
 
 def select_windows(frames: list[Frame], source: FrameSource, settings: Settings, out_dir: Path, resume: bool,

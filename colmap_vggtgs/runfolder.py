@@ -36,7 +36,7 @@ RUN_JSON = "run.json"
 RUN_ENTRIES = ("run.json", "config.yaml", "run.log", "keyframes.json", "submaps", "sparse", "gaussians.ply",
                "gaussians_submaps", "undistorted", "trajectory.tum", "keyframes.tum", "calibration.json",
                "report.html", "metrics.json", "compare.json", "compare_colmap", "images", "COMPLETE",
-               ".staging", "summary.json")
+               ".staging", "summary.json", "sfm")
 
 
 def is_run_folder(out: Path) -> bool:

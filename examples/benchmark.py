@@ -1,65 +1,92 @@
 #!/usr/bin/env python
-"""End-to-end benchmark: the whole ``reconstruct`` pipeline, per stage, next to COLMAP's SfM.
+"""End-to-end benchmark: the default command on real data, next to pycolmap's own SfM of the same
+images measured in the same run, on the same machine.
 
-Runs ``colmap_vggtgs.pipeline.reconstruct`` on a TUM sequence (default
-``../shared/data/tum_fr1_rpy``, 723 frames) or any image folder, then prints one table:
-per stage the wall time, its share of the total and the peak GPU memory allocated while it
-ran; the full FPS (input frames / wall time of the whole run, frame reading included) and
-the backend FPS (input frames / wall time without the frontend's prior inference, with the
-overlapping COLMAP frontend: without the time spent waiting for priors); the ATE
-over keyframes and over all frames against ``groundtruth.txt`` (Sim(3)-aligned, as
-``evo_ape -as``) and, for TUM freiburg1 data, the calibration error against the factory
-calibration. With ``--colmap-baseline`` (the default) pycolmap's own SfM runs on the same
-frames in the same process (``colmap-vggtgs compare``), and its wall time, registered frames
-and ATE go into the same table.
+For each data set it runs ``colmap-vggtgs reconstruct`` (through
+:func:`colmap_vggtgs.pipeline.reconstruct`, the CLI's code path, default settings unless
+``--preset``/``--set``), then pycolmap's incremental SfM on the same images at their input
+resolution with one shared camera (``--baseline-models``: COLMAP camera models; OPENCV is what
+the issues compare against, SIMPLE_RADIAL is COLMAP's own default), and scores both against the
+ground truth:
 
-Frontends (``--frontend``):
+* ATE: RMSE of the camera centres after a Sim(3) alignment (as ``evo_ape -as``), over every
+  image with a pose (ours: every frame of ``trajectory.tum``; pycolmap: its registered images)
+  and, for ours, over the keyframes;
+* registered images, points3D;
+* the camera against the reference one: relative focal error and the projection error over a
+  41 x 31 grid (:func:`colmap_vggtgs.eval.calibration.calibration_errors`);
+* wall time and the device.
 
-* ``colmap``: pycolmap SfM per window (weights-free; real priors, real accuracy);
-* ``vggt-random``: the VGGT-1B architecture with random weights. Its timing and memory are
-  those of the real network (they do not depend on the weights) but its priors are noise,
-  so downstream accuracy is meaningless; the table says so;
-* ``vggt``: the real checkpoint (``--vggt-weights`` or the usual lookup).
+Data sets (``--data``, repeatable; names or folders): ``fountain`` and ``herzjesu`` (Strecha,
+``cameras_gt.json``), ``temple`` (Middlebury ring, ``templeR_par.txt``), ``fr3`` (TUM fr3
+office, 17 frames, factory PINHOLE camera), ``fr1`` (TUM fr1/rpy, 723 frames, factory OPENCV
+camera; ``--frames 300`` for its first 300). Default: fountain herzjesu temple fr3.
+
+``--write-docs docs/benchmarks.md`` replaces this run's rows in that page's table (one row per
+data set, preset and device; rows of other devices or data are kept).
 
 Examples::
 
-    # GPU machine, the issue-9 setting (640x480)
-    python examples/benchmark.py --device cuda --frontend colmap --out /tmp/bench_fr1
-    python examples/benchmark.py --device cuda --frontend vggt-random --no-colmap-baseline
-    # the 2-core CPU, default settings chosen by --device auto
-    python examples/benchmark.py --data ../shared/data/tum_fr3_office_17
-    python examples/benchmark.py --frames 300
-
-Needs the package installed (``pip install -e .``: ``cli/`` and ``exporters/`` are mapped into
-``colmap_vggtgs`` at install time). Writes ``OUT/benchmark.json`` next to the run folder's own
-files.
+    python examples/benchmark.py                                   # the photo sets and fr3, CPU
+    python examples/benchmark.py --data fr1 --frames 300 --write-docs docs/benchmarks.md
+    python examples/benchmark.py --data fr1 --device cuda          # on the GPU machine
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import logging
 import os
 import platform
+import re
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_DATA = ROOT.parent / "shared" / "data" / "tum_fr1_rpy"
+DATA = ROOT.parent / "shared" / "data"
 
-# Stages whose time is the frontend's prior inference (excluded from the backend FPS).
-FRONTEND_STAGES = ("frontend", "frontend_init")
+log = logging.getLogger("benchmark")
+
+
+@dataclass
+class DataSet:
+    name: str
+    images: Path  # what the user passes to reconstruct
+    gt: Path  # ground-truth poses (Strecha JSON, Middlebury par, TUM trajectory)
+    camera: Optional[object] = None  # reference Camera, None: from the GT file
+
+
+def data_sets() -> dict[str, DataSet]:
+    from colmap_vggtgs.camera import Camera
+    from colmap_vggtgs.io.tum import TUM_FR1_FACTORY
+
+    fr3 = Camera(640, 480, 535.4, 539.2, 320.1, 247.6)  # TUM fr3: pre-rectified (data README)
+    return {
+        "fountain": DataSet("fountain", DATA / "strecha_fountain_p11" / "images",
+                            DATA / "strecha_fountain_p11" / "cameras_gt.json"),
+        "herzjesu": DataSet("herzjesu", DATA / "strecha_herz_jesus_p8" / "images",
+                            DATA / "strecha_herz_jesus_p8" / "cameras_gt.json"),
+        "temple": DataSet("temple", DATA / "middlebury_templering", DATA / "middlebury_templering" / "templeR_par.txt"),
+        "fr3": DataSet("fr3", DATA / "tum_fr3_office_17", DATA / "tum_fr3_office_17" / "groundtruth.txt", fr3),
+        "fr1": DataSet("fr1", DATA / "tum_fr1_rpy", DATA / "tum_fr1_rpy" / "groundtruth.txt", TUM_FR1_FACTORY),
+    }
 
 
 def device_name(device: str) -> str:
     import torch
 
     if device.startswith("cuda") or (device == "auto" and torch.cuda.is_available()):
-        return torch.cuda.get_device_name(0)
+        return f"{torch.cuda.get_device_name(0)} ({os.cpu_count()} CPU cores)"
     cpu = platform.processor() or "CPU"
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -68,258 +95,281 @@ def device_name(device: str) -> str:
                 break
     except OSError:
         pass
-    return f"{cpu} ({os.cpu_count()} cores, torch threads {torch.get_num_threads()})"
+    return f"{cpu} ({os.cpu_count()} cores)"
 
 
-class DeviceMemorySampler:
-    """Peak GPU memory in use on the whole device while it runs (``cudaMemGetInfo`` every
-    50 ms): every process (the BA workers too) and their CUDA contexts included."""
-
-    def __init__(self, enabled: bool, period: float = 0.05) -> None:
-        import threading
-
-        self.enabled, self.period = enabled, period
-        self.before_mib = self.peak_mib = 0.0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="gpu-memory-sampler", daemon=True)
-
-    def _used(self) -> float:
-        import torch
-
-        free, total = torch.cuda.mem_get_info()
-        return (total - free) / 2**20
-
-    def _run(self) -> None:
-        while not self._stop.wait(self.period):
-            self.peak_mib = max(self.peak_mib, self._used())
-
-    def __enter__(self):
-        if self.enabled:
-            self.before_mib = self.peak_mib = self._used()
-            self._thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        if self.enabled:
-            self._stop.set()
-            self._thread.join()
-
-
-def prepare_input(data: Path, frames: int | None, work: Path) -> tuple[Path, Path | None]:
-    """(image folder, groundtruth.txt or None). With ``frames``, a folder of links to the first N."""
-    rgb = data / "rgb" if (data / "rgb").is_dir() else data
-    gt = data / "groundtruth.txt"
-    gt = gt if gt.is_file() else None
-    if not rgb.is_dir():
-        sys.exit(f"error: {rgb} is not a folder of images")
-    if frames is None:
-        return rgb, gt
-    names = sorted(p.name for p in rgb.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
-    if len(names) < frames:
-        sys.exit(f"error: --frames {frames} but {rgb} holds only {len(names)} images")
-    sub = work / f"input_first{frames}" / "rgb"
+def first_frames(ds: DataSet, n: Optional[int], work: Path) -> Path:
+    """The data set's input, or a TUM-style copy (links) of its first ``n`` frames."""
+    if n is None:
+        return ds.images
+    rgb_txt = ds.images / "rgb.txt"
+    sub = work / f"{ds.name}_first{n}"
     if sub.exists():
         shutil.rmtree(sub)
-    sub.mkdir(parents=True)
-    for n in names[:frames]:
-        os.symlink((rgb / n).resolve(), sub / n)
-    return sub, gt
+    (sub / "rgb").mkdir(parents=True)
+    if rgb_txt.is_file():
+        rows = [ln for ln in rgb_txt.read_text().splitlines() if ln.strip() and not ln.startswith("#")][:n]
+        for ln in rows:
+            rel = ln.split()[1]
+            os.symlink((ds.images / rel).resolve(), sub / rel)
+        (sub / "rgb.txt").write_text("\n".join(rows) + "\n")
+        return sub
+    names = sorted(p.name for p in ds.images.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg"))[:n]
+    for nm in names:
+        os.symlink((ds.images / nm).resolve(), sub / "rgb" / nm)
+    return sub / "rgb"
 
 
-def build_frontend(kind: str, settings, device):
-    """None (the pipeline builds it from settings) or a VGGT frontend with random weights."""
-    if kind != "vggt-random":
-        return None
-    import numpy as np
-    import torch
+# -- scoring ---------------------------------------------------------------------------------
+def gt_poses(ds: DataSet, name_stamps: dict[str, float]) -> tuple[dict[str, np.ndarray], object]:
+    """({image name: GT cam_from_world}, reference camera) for the names of a model."""
+    from colmap_vggtgs.eval.photo_gt import is_photo_gt, read_photo_gt
+    from colmap_vggtgs.eval.compare import load_gt_poses
 
-    from colmap_vggtgs.frontend.vggt.weights import random_vggt
-    from colmap_vggtgs.frontend.vggt_frontend import VGGTFrontend
-
-    class RandomWeightsVGGT(VGGTFrontend):
-        """The network runs in full (its time and memory do not depend on the weights), but
-        random weights decode to non-finite or absurd cameras. So that the stages after it
-        run and can be timed, every window gets a usable stand-in: a pinhole camera with
-        COLMAP's default focal (1.2 max(W, H)), a camera sliding sideways by 1 % of the
-        median depth per frame, and the decoded depth normalised to median 1 and clipped to
-        [0.2, 5]. The downstream work (Gaussians, renders, iterations) is then that of a
-        real window; accuracy is meaningless."""
-
-        def _build(self, frames, images, T, K, depth, conf, valid):
-            S, H, W = np.asarray(images).shape[:3]
-            f = 1.2 * max(W, H)
-            K = np.tile(np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]]), (S, 1, 1))
-            T = np.tile(np.eye(4), (S, 1, 1))
-            T[:, 0, 3] = -0.01 * np.arange(S)
-            d = np.where(np.isfinite(depth), np.abs(depth), 0.0)
-            med = float(np.median(d[d > 0])) if (d > 0).any() else 1.0
-            depth = np.clip(d / med, 0.2, 5.0).astype(np.float32)  # median 1, no zeros or outliers
-            conf = np.where(np.isfinite(conf), np.abs(conf), 1.0).astype(np.float32) + 1e-3
-            return super()._build(frames, images, T, K, depth, conf, np.ones_like(depth, bool))
-
-    dev = torch.device(device if device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu"))
-    model = random_vggt(dev, aggregator_dtype=torch.bfloat16 if dev.type == "cuda" else None)
-    return RandomWeightsVGGT(settings.frontend, dev, model=model)
+    if is_photo_gt(ds.gt):
+        gt = read_photo_gt(ds.gt)
+        return {n: gt.pose(n) for n in gt.matched(name_stamps)}, (ds.camera or gt.shared_camera())
+    return load_gt_poses(ds.gt, name_stamps), ds.camera
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", type=Path, default=DEFAULT_DATA, help="TUM sequence folder or image folder")
-    ap.add_argument("--frames", type=int, default=None, help="use only the first N frames")
-    ap.add_argument("--out", type=Path, default=None, help="run folder (default: a temporary folder)")
-    ap.add_argument("--device", default="auto", help="auto | cpu | cuda")
-    ap.add_argument("--frontend", default="colmap", choices=("colmap", "vggt-random", "vggt"))
-    ap.add_argument("--preset", default="default")
-    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
-    ap.add_argument("--colmap-baseline", action=argparse.BooleanOptionalAction, default=True,
-                    help="also run pycolmap's SfM on the same frames (default: on)")
-    ap.add_argument("--gt-calib", choices=("auto", "tum-fr1", "none"), default="auto",
-                    help="reference calibration (auto: TUM fr1 factory calibration for rgbd_dataset_freiburg1 / fr1 folders)")
-    ap.add_argument("-v", "--verbose", action="store_true")
-    args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    logging.getLogger("colmap_vggtgs").setLevel(logging.INFO)
+def score(poses: dict[str, np.ndarray], camera, ds: DataSet, name_stamps: dict[str, float],
+          keyframes: Optional[set] = None) -> dict:
+    """ATE (all posed images, keyframes), focal and calibration error of one model."""
+    from colmap_vggtgs.eval.calibration import calibration_errors
+    from colmap_vggtgs.eval.trajectory import ate
+    from colmap_vggtgs.geometry import se3_inverse
 
-    import torch
+    ref, ref_cam = gt_poses(ds, name_stamps)
+    names = [n for n in poses if n in ref]
+    out: dict = {"posed": len(poses), "gt_matched": len(names)}
+    if len(names) >= 3:
+        est = np.stack([se3_inverse(poses[n]) for n in names])
+        gt = np.stack([se3_inverse(ref[n]) for n in names])
+        out["ate_m"] = ate(est, gt)[0]
+        if keyframes:
+            kf = [k for k, n in enumerate(names) if n in keyframes]
+            if len(kf) >= 3:
+                out["ate_keyframes_m"] = ate(est[kf], gt[kf])[0]
+    if camera is not None and ref_cam is not None:
+        ce = calibration_errors(ref_cam, camera)
+        out["focal_err_pct"] = 100 * ce.focal_rel_err
+        out["calib_err_px"] = ce.proj_err_px
+    return out
+
+
+def model_poses(rec) -> tuple[dict[str, np.ndarray], object]:
+    from colmap_vggtgs.camera import Camera
+
+    poses = {}
+    for im in rec.images.values():
+        if im.has_pose:
+            T = np.eye(4)
+            T[:3, :4] = im.cam_from_world().matrix()
+            poses[im.name] = T
+    cam = next(iter(rec.cameras.values()))
+    return poses, Camera.from_colmap(cam.model.name, int(cam.width), int(cam.height), list(cam.params))
+
+
+def input_stamps(images: Path) -> dict[str, float]:
+    """Frame name -> timestamp as the run reads them (TUM rgb.txt, else the file order)."""
+    from colmap_vggtgs.config import InputSettings
+    from colmap_vggtgs.io import read_frames
+
+    src = read_frames(images, InputSettings(max_size=64))
+    return {f.name: f.timestamp for f in src.frames}
+
+
+# -- runs ------------------------------------------------------------------------------------
+def run_ours(images: Path, out: Path, args) -> dict:
+    import pycolmap
 
     from colmap_vggtgs.config import Settings, parse_set_items
-    from colmap_vggtgs.errors import ConfigError
-    from colmap_vggtgs.eval.evaluate import evaluate
-    from colmap_vggtgs.io.tum import TUM_FR1_FACTORY
     from colmap_vggtgs.pipeline import reconstruct
 
-    work = Path(tempfile.mkdtemp(prefix="cvgs_bench_")) if args.out is None else args.out.parent
-    out = args.out or work / "run"
-    images, gt = prepare_input(args.data, args.frames, work)
-    n_frames = sum(1 for p in images.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
-    overrides: dict = {"device": args.device,
-                       "frontend": {"kind": "vggt" if args.frontend.startswith("vggt") else "colmap"}}
-    try:
-        for section, values in parse_set_items(args.set).items():
-            overrides.setdefault(section, {}).update(values)
-    except ConfigError as e:
-        sys.exit(f"error: {e}")
+    overrides: dict = {"device": args.device}
+    if args.frontend != "auto":
+        overrides["frontend"] = {"kind": args.frontend}
+    for section, values in parse_set_items(args.set).items():
+        overrides.setdefault(section, {}).update(values)
     settings = Settings.from_preset(args.preset).merged(overrides)
     user_keys = {(sec, k) for sec, v in overrides.items() if isinstance(v, dict) for k in v}
-    dev_name = device_name(args.device)
-
     t0 = time.perf_counter()
-    frontend = build_frontend(args.frontend, settings, args.device)
-    t_model = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    cuda = args.device.startswith("cuda") or (args.device == "auto" and torch.cuda.is_available())
-    with DeviceMemorySampler(cuda) as device_mem:
-        result = reconstruct(images, out, settings, overwrite=True, progress=sys.stderr.isatty(),
-                             user_keys=user_keys, frontend=frontend)
+    result = reconstruct(images, out, settings, overwrite=True, progress=False, user_keys=user_keys)
     wall = time.perf_counter() - t0
-    state = json.loads((out / "run.json").read_text())
-    timings = dict(state.get("timings") or result.summary.get("timings") or {})
-    timings.pop("total", None)
-    # work done on other threads or workers, overlapped with the stages (not part of the wall time)
-    busy = {k: timings.pop(k) for k in list(timings) if k.endswith("_task_total")}
-    peaks = state.get("gpu_peak_mib") or {}
-
-    gt_calib = None
-    if args.gt_calib == "tum-fr1" or (args.gt_calib == "auto" and "fr1" in str(args.data).lower()):
-        gt_calib = TUM_FR1_FACTORY
-    metrics = {}
-    if gt is not None:
-        metrics = evaluate(out, gt, gt_calib=gt_calib, write=True, echo=False)
-
-    frontend_s = sum(timings.get(k, 0.0) for k in FRONTEND_STAGES)
-    rows = [(k, v, 100.0 * v / wall, peaks.get(k)) for k, v in timings.items()]
-    lines = [f"colmap-vggtgs benchmark on {dev_name}",
-             f"data {args.data} ({n_frames} frames{'' if args.frames is None else ', first ' + str(args.frames)}), "
-             f"frontend {args.frontend}, preset {args.preset}, working size from input.max_size "
-             f"{settings.input.max_size if args.device != 'auto' or torch.cuda.is_available() else 'CPU auto'}"]
-    if args.frontend == "vggt-random":
-        lines.append("NOTE: VGGT runs with RANDOM weights (timing and memory only; its priors are noise, "
-                     "accuracy figures below are meaningless)")
-    lines.append(f"{'stage':<16}{'wall s':>10}{'share':>9}{'peak GPU MiB':>15}")
-    for k, v, share, pk in rows:
-        lines.append(f"{k:<16}{v:>10.2f}{share:>8.1f}%{(f'{pk:.0f}' if pk is not None else '-'):>15}")
-    other = wall - sum(timings.values())
-    pk_export = f"{peaks['export']:.0f}" if "export" in peaks else "-"
-    lines.append(f"{'export+other':<16}{other:>10.2f}{100 * other / wall:>8.1f}%{pk_export:>15}")
-    # the driver's peak, plus what the BA worker processes held (upper bound: summed)
-    driver = [v for k, v in peaks.items() if k != "ba_workers"]
-    peak_all = (max(driver) if driver else 0.0) + peaks.get("ba_workers", 0.0) if peaks else None
-    lines.append(f"{'total':<16}{wall:>10.2f}{100.0:>8.1f}%{(f'{peak_all:.0f}' if peak_all else '-'):>15}")
-    if "ba_workers" in peaks:
-        lines.append(f"(BA worker processes: {peaks['ba_workers']:.0f} MiB allocated at most, summed over the "
-                     "processes; the driver's per-stage peaks above exclude them)")
-    if cuda:
-        lines.append(f"GPU memory in use on the device, all processes and CUDA contexts included: peak "
-                     f"{device_mem.peak_mib:.0f} MiB ({device_mem.before_mib:.0f} MiB before the run)")
-    for k, v in busy.items():
-        what = {"frontend_task_total": "frontend threads", "ba_task_total": "BA workers",
-                "alignment_prefetch_task_total": "alignment thread",
-                "tracking_ahead_task_total": "tracking ahead (GPU)",
-                "keyframes_task_total": "keyframe selection, beside the first windows"}.get(k, k)
-        lines.append(f"({what}: {v:.1f} s of work, overlapped with the stages above)")
-    lines.append(f"full FPS {n_frames / wall:.3f} ({n_frames} frames / {wall:.1f} s, frame reading included)   "
-                 f"backend FPS {n_frames / max(wall - frontend_s, 1e-9):.3f} (without {frontend_s:.1f} s of prior inference"
-                 f"{' left after the overlap' if 'frontend_task_total' in busy else ''})")
-    if t_model > 0.5:
-        lines.append(f"(building the random-weight model took {t_model:.1f} s, not counted)")
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    poses, cam = model_poses(rec)
     summ = result.summary
-    lines.append(f"keyframes {state.get('num_keyframes')}, windows {state.get('num_windows')}, "
-                 f"submaps {summ.get('submaps', '?')}, loops accepted {(summ.get('loops') or {}).get('accepted', '?')} / "
-                 f"rejected {(summ.get('loops') or {}).get('rejected', '?')}")
-    if metrics:
-        lines.append(f"ours:   ATE all frames {metrics.get('ate_rmse_m', float('nan')):.4f} m "
-                     f"({metrics.get('num_frames_matched')} matched), keyframes "
-                     f"{metrics.get('keyframes_ate_rmse_m', float('nan')):.4f} m")
-        if "calib_proj_err_px" in metrics:
-            lines.append(f"        calibration vs factory: projection {metrics['calib_proj_err_px']:.3f} px, "
-                         f"ray {metrics['calib_ray_err_deg']:.4f} deg")
-    def write(colmap):
-        table = "\n".join(lines)
-        (out / "benchmark.json").write_text(json.dumps({
-            "device": dev_name, "frames": n_frames, "wall_s": wall, "timings": timings, "overlapped": busy,
-            "gpu_peak_mib": peaks, "device_used_peak_mib": device_mem.peak_mib if cuda else None,
-            "device_used_before_mib": device_mem.before_mib if cuda else None,
-            "full_fps": n_frames / wall, "backend_fps": n_frames / max(wall - frontend_s, 1e-9),
-            "frontend": args.frontend, "metrics": metrics,
-            "colmap": None if colmap is None else {k: v for k, v in colmap.items() if k != "table"},
-            "table": table}, indent=2, default=str))
+    return {"wall_s": wall, "poses": poses, "camera": cam, "points3D": int(rec.num_points3D()),
+            "keyframes": keyframe_names(out, input_stamps(images)), "summary": summ,
+            "timings": summ.get("timings", {})}
 
-    # ours first: the baseline can take long on big inputs
-    print("\n".join(lines), flush=True)
-    write(None)
-    n_ours = len(lines)
-    colmap = None
-    if args.colmap_baseline:
-        from colmap_vggtgs.exporters.compare import compare_with_colmap
 
-        t0 = time.perf_counter()
-        try:
-            ref = None
-            if gt_calib is not None:
-                ref = out / "gt_calibration.json"
-                ref.write_text(json.dumps(gt_calib.to_dict()))
-            colmap = compare_with_colmap(out, images_dir=images, gt=gt, gt_calib=ref, write=True)
-        except Exception as e:  # the baseline failing is a result, not a crash of the benchmark
-            colmap = {"error": str(e)}
-        colmap["wall_s_measured"] = time.perf_counter() - t0
+def keyframe_names(out: Path, stamps: dict[str, float]) -> set[str]:
+    """The frames of ``OUT/keyframes.tum`` (by timestamp)."""
+    from colmap_vggtgs.io.tum import read_tum
 
-    if colmap is not None:
-        if "error" in colmap:
-            lines.append(f"COLMAP: failed ({colmap['error']}) after {colmap['wall_s_measured']:.1f} s")
+    path = out / "keyframes.tum"
+    if not path.is_file():
+        return set()
+    t, _ = read_tum(path)
+    names = list(stamps)
+    st = np.array([stamps[n] for n in names])
+    return {names[int(np.argmin(np.abs(st - x)))] for x in t}
+
+
+def run_pycolmap(images: Path, names: list[str], work: Path, model: str) -> dict:
+    from colmap_vggtgs.eval.compare import run_colmap_sfm
+
+    t0 = time.perf_counter()
+    rec, timings, matcher = run_colmap_sfm(images, names, work, camera_model=model)
+    wall = time.perf_counter() - t0
+    if rec is None:
+        return {"wall_s": wall, "poses": {}, "camera": None, "points3D": 0, "matcher": matcher}
+    poses, cam = model_poses(rec)
+    return {"wall_s": wall, "poses": poses, "camera": cam, "points3D": int(rec.num_points3D()), "matcher": matcher}
+
+
+def fmt(v, f="{:.4f}") -> str:
+    return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f.format(v)
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "?"
+
+
+DOC_HEADER = ("| data | frames | device | command | ours: ATE all / keyframes (m) | ours: focal err, calib err "
+              "| ours: points3D | ours: time | pycolmap: model, registered, ATE (m) | pycolmap: focal err, calib err "
+              "| pycolmap: points3D | pycolmap: time | date, commit |")
+
+
+def doc_rows(results: list[dict]) -> list[tuple[str, str]]:
+    """(key, markdown row) per data set and baseline model: the key (data, preset, device) names
+    the row that a later run replaces."""
+    rows = []
+    for r in results:
+        o = r["ours"]
+        for b in r["baselines"]:
+            key = f"{r['data']}|{r['command']}|{r['device']}|{b['model']}"
+            rows.append((key, "| " + " | ".join([
+                r["data"], str(r["frames"]), r["device"], f"`{r['command']}`",
+                f"{fmt(o.get('ate_m'))} / {fmt(o.get('ate_keyframes_m'))}",
+                f"{fmt(o.get('focal_err_pct'), '{:.3f}')} %, {fmt(o.get('calib_err_px'), '{:.2f}')} px",
+                str(o["points3D"]), f"{o['wall_s']:.0f} s",
+                f"{b['model']}, {b['posed']}/{r['frames']}, {fmt(b.get('ate_m'))}",
+                f"{fmt(b.get('focal_err_pct'), '{:.3f}')} %, {fmt(b.get('calib_err_px'), '{:.2f}')} px",
+                str(b["points3D"]), f"{b['wall_s']:.0f} s", f"{r['date']}, {r['commit']}"]) + " |"))
+    return rows
+
+
+def write_docs(path: Path, results: list[dict]) -> None:
+    """Replace this run's rows in the table of ``path`` (created with a header if missing)."""
+    begin, end = "<!-- benchmark:begin -->", "<!-- benchmark:end -->"
+    text = path.read_text() if path.exists() else ""
+    if begin not in text:
+        text = (text.rstrip() + "\n\n" if text else "# Benchmarks\n\n") + \
+            f"{begin}\n{DOC_HEADER}\n|{'---|' * DOC_HEADER.count(' | ') + '---|'}\n{end}\n"
+    head, rest = text.split(begin, 1)
+    table, tail = rest.split(end, 1)
+    lines = [ln for ln in table.strip().splitlines() if ln.strip()]
+    header, sep, body = lines[0], lines[1], lines[2:]
+    new = dict(doc_rows(results))
+
+    def key(row: str) -> str:
+        cells = [c.strip() for c in row.strip().strip("|").split("|")]
+        model = cells[8].split(",")[0].strip() if len(cells) > 8 else ""
+        return f"{cells[0]}|{cells[3].strip('`')}|{cells[2]}|{model}"
+
+    kept = [ln for ln in body if key(ln) not in new]
+    out = [DOC_HEADER, sep] + kept + list(new.values())
+    path.write_text(head + begin + "\n" + "\n".join(out) + "\n" + end + tail)
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", action="append", default=None,
+                    help="data set name (fountain, herzjesu, temple, fr3, fr1) or image folder; repeatable")
+    ap.add_argument("--gt", type=Path, help="ground truth for a --data folder (Strecha JSON, Middlebury par, TUM)")
+    ap.add_argument("--frames", type=int, default=None, help="use only the first N frames")
+    ap.add_argument("--out", type=Path, default=None, help="work folder (default: a temporary one)")
+    ap.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    ap.add_argument("--preset", default="default")
+    ap.add_argument("--frontend", default="auto", choices=("auto", "colmap", "vggt"))
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    ap.add_argument("--baseline-models", default="OPENCV",
+                    help="comma-separated COLMAP camera models of the pycolmap baseline ('' for none)")
+    ap.add_argument("--write-docs", type=Path, help="replace this run's rows in this markdown page")
+    ap.add_argument("--json", type=Path, help="write the results here")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(message)s")
+    logging.getLogger("colmap_vggtgs").setLevel(logging.INFO if args.verbose else logging.WARNING)
+
+    known = data_sets()
+    chosen = []
+    for d in args.data or ["fountain", "herzjesu", "temple", "fr3"]:
+        if d in known:
+            chosen.append(known[d])
         else:
-            cm = (colmap.get("poses_vs_gt") or {}).get("colmap") or {}
-            ate_c = cm.get("ate_rmse")
-            lines.append(f"COLMAP: {colmap['wall_s_measured']:.1f} s (SfM {colmap['colmap'].get('timings')}), registered "
-                         f"{colmap['colmap'].get('registered', 0)}/{n_frames}, "
-                         f"ATE {'n/a' if ate_c is None else f'{ate_c:.4f} m'} over registered frames")
-            cal = (colmap.get("calibration_vs_gt") or {}).get("colmap")
-            if cal:
-                lines.append(f"        calibration vs factory: projection {cal['projection_px_mean']:.3f} px, "
-                             f"ray {cal['ray_deg_mean']:.4f} deg")
-    if colmap is not None:
-        print("\n".join(lines[n_ours:]), flush=True)
-        write(colmap)
+            if args.gt is None:
+                sys.exit(f"error: --data {d} is not a known data set; pass its ground truth with --gt")
+            chosen.append(DataSet(Path(d).name, Path(d), args.gt))
+    missing = [ds.name for ds in chosen if not ds.images.exists()]
+    if missing:
+        sys.exit(f"error: data not found for {', '.join(missing)} (expected under {DATA})")
+    work = args.out or Path(tempfile.mkdtemp(prefix="cvgs_bench_"))
+    work.mkdir(parents=True, exist_ok=True)
+    dev = device_name(args.device)
+    models = [m for m in args.baseline_models.split(",") if m]
+    command = "colmap-vggtgs reconstruct IMAGES OUT" + ("" if args.preset == "default" else f" --preset {args.preset}") \
+        + "".join(f" --set {s}" for s in args.set) + (f" (first {args.frames} frames)" if args.frames else "")
+    results = []
+    for ds in chosen:
+        images = first_frames(ds, args.frames, work)
+        stamps = input_stamps(images)
+        print(f"== {ds.name}: {len(stamps)} frames from {images} on {dev}", flush=True)
+        ours = run_ours(images, work / f"{ds.name}_ours", args)
+        o = {**score(ours["poses"], ours["camera"], ds, stamps, ours["keyframes"]), "wall_s": ours["wall_s"],
+             "points3D": ours["points3D"]}
+        r = {"data": ds.name, "frames": len(stamps), "device": dev, "command": command, "ours": o,
+             "baselines": [], "date": datetime.date.today().isoformat(), "commit": git_commit(),
+             "input_kind": ours["summary"].get("input_kind")}
+        print(f"   ours: {fmt(o.get('ate_m'))} m ATE over {o['gt_matched']} posed, keyframes "
+              f"{fmt(o.get('ate_keyframes_m'))} m, focal {fmt(o.get('focal_err_pct'), '{:.3f}')} %, calib "
+              f"{fmt(o.get('calib_err_px'), '{:.2f}')} px, {o['points3D']} points3D, {o['wall_s']:.1f} s", flush=True)
+        stages = {k: v for k, v in (ours["timings"] or {}).items() if not k.endswith("_task_total") and k != "total"}
+        print("   stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in stages.items()), flush=True)
+        for m in models:
+            b = run_pycolmap(images, list(stamps), work / f"{ds.name}_pycolmap_{m}", m)
+            sb = {**score(b["poses"], b["camera"], ds, stamps), "wall_s": b["wall_s"], "points3D": b["points3D"],
+                  "model": m, "posed": len(b["poses"])}
+            r["baselines"].append(sb)
+            print(f"   pycolmap {m}: {fmt(sb.get('ate_m'))} m ATE over {sb['posed']}/{len(stamps)} registered, "
+                  f"focal {fmt(sb.get('focal_err_pct'), '{:.3f}')} %, calib {fmt(sb.get('calib_err_px'), '{:.2f}')} px, "
+                  f"{sb['points3D']} points3D, {sb['wall_s']:.1f} s", flush=True)
+        results.append(r)
+    print()
+    print(f"device: {dev}; command: {command}")
+    print(f"{'data':<10}{'frames':>7} | {'ours ATE':>9}{'kf ATE':>9}{'focal%':>8}{'calib px':>9}{'pts':>7}{'s':>6} |"
+          f" {'pycolmap':<14}{'reg':>5}{'ATE':>9}{'focal%':>8}{'calib px':>9}{'pts':>7}{'s':>6}")
+    for r in results:
+        o = r["ours"]
+        for k, b in enumerate(r["baselines"] or [{}]):
+            left = (f"{r['data']:<10}{r['frames']:>7} | {fmt(o.get('ate_m')):>9}{fmt(o.get('ate_keyframes_m')):>9}"
+                    f"{fmt(o.get('focal_err_pct'), '{:.3f}'):>8}{fmt(o.get('calib_err_px'), '{:.2f}'):>9}"
+                    f"{o['points3D']:>7}{o['wall_s']:>6.0f}") if k == 0 else " " * 65
+            right = "" if not b else (f" {b['model']:<14}{b['posed']:>5}{fmt(b.get('ate_m')):>9}"
+                                      f"{fmt(b.get('focal_err_pct'), '{:.3f}'):>8}{fmt(b.get('calib_err_px'), '{:.2f}'):>9}"
+                                      f"{b['points3D']:>7}{b['wall_s']:>6.0f}")
+            print(left + " |" + right)
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1, default=str))
+    if args.write_docs:
+        write_docs(args.write_docs, results)
+        print(f"rows replaced in {args.write_docs}")
     return 0
 
 

@@ -20,7 +20,7 @@ from colmap_vggtgs.camera import Camera
 from colmap_vggtgs.errors import ExportError
 from colmap_vggtgs.types import Frame
 
-from .atomic import staging
+from colmap_vggtgs.io.atomic import staging
 from .colmap_model import ColmapModelInfo, to_pycolmap_camera, verify_model
 
 log = logging.getLogger(__name__)

@@ -12,7 +12,8 @@ import pytest
 from colmap_vggtgs.eval.photo_gt import is_photo_gt, read_photo_gt
 from colmap_vggtgs.errors import EvaluationError
 from colmap_vggtgs.sfm.calibrate import combine_with_prior
-from colmap_vggtgs.sfm.photos import PhotoSettings, photo_pairs
+from colmap_vggtgs.config import SfMSettings
+from colmap_vggtgs.sfm.photos import photo_pairs
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"real data not found at {DATA}")
@@ -33,7 +34,7 @@ def test_prior_keeps_a_well_observed_principal_point_and_centres_a_poor_one():
 
 
 def test_photo_pairs_exhaustive_then_retrieval():
-    s = PhotoSettings(exhaustive_up_to=5, retrieval_neighbours=2, sequential_neighbours=1)
+    s = SfMSettings(exhaustive_up_to=5, retrieval_neighbours=2, sequential_neighbours=1)
     assert photo_pairs(5, s) == [(i, j) for i in range(5) for j in range(i + 1, 5)]
     # 8 photos in two scenes (0-3, 4-7): retrieval pairs stay inside a scene but for order neighbours
     d = np.zeros((8, 2))
@@ -102,3 +103,60 @@ def test_input_kind_of_the_shared_data():
     assert kind("middlebury_templering") == "photos"
     assert kind("tum_fr3_office_17") == "photos"  # frames 1 s apart (rgb.txt)
     assert kind("tum_fr1_rpy") == "video"  # 30 Hz
+
+
+def _model_poses(rec):
+    poses = {}
+    for im in rec.images.values():
+        if im.has_pose:
+            T = np.eye(4)
+            T[:3, :4] = im.cam_from_world().matrix()
+            poses[im.name] = T
+    return poses
+
+
+@needs_data
+@pytest.mark.slow
+def test_fountain_photo_set_end_to_end(tmp_path):
+    """The default command on Strecha fountain-P11: every photo registered by the photo SfM,
+    poses and camera at least as good as pycolmap's own SfM of the same photos (measured once:
+    ATE 0.0048 m, 11.7 px calibration error), points3D from measured tracks whose reprojection
+    errors pycolmap's bundle adjuster leaves almost as they are."""
+    import pycolmap
+
+    from colmap_vggtgs.cli.main import main
+    from colmap_vggtgs.eval.calibration import calibration_errors
+    from colmap_vggtgs.eval.trajectory import ate
+    from colmap_vggtgs.geometry import se3_inverse
+
+    src = DATA / "strecha_fountain_p11"
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(src / "images"), str(out), "-q"]) == 0
+    assert json.loads((out / "summary.json").read_text())["input_kind"] == "photos"
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    gt = read_photo_gt(src / "cameras_gt.json")
+    poses = _model_poses(rec)
+    assert len(poses) == 11, f"{len(poses)} of 11 photos registered"
+    names = sorted(poses)
+    err = ate(np.stack([se3_inverse(poses[n]) for n in names]), np.stack([se3_inverse(gt.pose(n)) for n in names]))[0]
+    assert err < 0.0045, f"ATE {err:.4f} m"
+    cam = next(iter(rec.cameras.values()))
+    assert cam.model.name == "OPENCV"
+    from colmap_vggtgs.camera import Camera
+
+    ours = Camera.from_colmap("OPENCV", cam.width, cam.height, list(cam.params))
+    ce = calibration_errors(gt.shared_camera(), ours)
+    assert ce.focal_rel_err < 0.002, f"focal error {100 * ce.focal_rel_err:.3f} %"
+    assert ce.proj_err_px < 3.0, f"calibration error {ce.proj_err_px:.2f} px"
+    # measured tracks: thousands of points, real reprojection errors, every image observing
+    assert rec.num_points3D() > 7000
+    e0 = rec.compute_mean_reprojection_error()
+    assert 0.05 < e0 < 1.0
+    assert all(im.num_points3D > 100 for im in rec.images.values())
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.print_summary = False
+    pycolmap.bundle_adjustment(rec, opts)
+    assert abs(rec.compute_mean_reprojection_error() - e0) < 0.1 * e0
+    # the splats and the undistorted set are there
+    assert (out / "gaussians.ply").stat().st_size > 10_000
+    assert len(list((out / "undistorted" / "images").iterdir())) == 11

@@ -451,7 +451,7 @@ class SubmapBA:
 
 
 #: Frontends whose window poses come out of a reprojection bundle adjustment already.
-SFM_PRIOR_SOURCES = ("colmap",)
+SFM_PRIOR_SOURCES = ("colmap", "sfm")
 
 
 def refines_poses(settings: BASettings, prior: WindowPrior) -> bool:

@@ -40,7 +40,15 @@ class AdjustSettings:
     filter_max_reprojection_error: float = 4.0  # drop observations beyond this after each adjustment (px)
     filter_min_tri_angle: float = 1.5  # ... and points seen under a smaller triangulation angle (deg)
     max_iterations: int = 100  # Ceres iterations per adjustment
+    loss_scale: float = 1.0  # soft-L1 robust loss scale (px): matches a few px off weigh less than under squares
     threads: int = 0  # Ceres threads (0: every core)
+
+    @classmethod
+    def from_settings(cls, settings, **kw) -> "AdjustSettings":
+        """The fields of ``settings`` (e.g. a :class:`~colmap_vggtgs.config.SfMSettings`) that
+        name one of these, with ``kw`` on top."""
+        names = {f for f in cls.__dataclass_fields__}
+        return cls(**{**{k: getattr(settings, k) for k in names if hasattr(settings, k)}, **kw})
 
     def validate(self) -> None:
         from ..errors import ConfigError
@@ -51,6 +59,8 @@ class AdjustSettings:
             raise ConfigError("principal_point_prior must be a finite number > 0")
         if self.rounds < 0 or self.max_iterations < 1:
             raise ConfigError("rounds must be >= 0 and max_iterations >= 1")
+        if not (self.loss_scale > 0 and np.isfinite(self.loss_scale)):
+            raise ConfigError("loss_scale must be a finite number > 0")
 
 
 @dataclass
@@ -110,6 +120,8 @@ def _ba_options(settings: AdjustSettings, *, principal_point: bool, threads: int
     ba.refine_extra_params = True
     ba.refine_principal_point = bool(principal_point)
     ba.print_summary = False
+    ba.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
+    ba.ceres.loss_function_scale = float(settings.loss_scale)
     ba.ceres.solver_options.max_num_iterations = int(settings.max_iterations)
     ba.ceres.solver_options.num_threads = int(threads)
     return ba

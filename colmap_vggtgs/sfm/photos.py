@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
 
+from ..config import SfMSettings
 from ..errors import FrontendError
 from ..types import Frame
 from .calibrate import AdjustSettings, adjust_model
@@ -29,36 +29,7 @@ from .workspace import (Workspace, colmap_output_to, cpu_threads, extract_featur
 log = logging.getLogger(__name__)
 
 
-@dataclass
-class PhotoSettings:
-    """Photo-collection SfM (``input.kind`` photos)."""
-
-    max_image_size: int = 3200  # longest side COLMAP works at (px; COLMAP's own default cap); 0: the input size
-    max_features: int = 8192  # SIFT features per photo (COLMAP's default)
-    exhaustive_up_to: int = 30  # match all pairs up to this many photos, else retrieval pairs
-    retrieval_neighbours: int = 20  # ... each photo with its this many most similar ones
-    sequential_neighbours: int = 3  # ... and with its neighbours in file order (often the capture order)
-    camera_model: str = "SIMPLE_RADIAL"  # the mapper's camera model (COLMAP's default); refined as RADIAL after
-    min_registered: float = 0.5  # fail when fewer than this share of the photos is registered
-    adjust: AdjustSettings = field(default_factory=AdjustSettings)
-    seed: int = 0
-
-    def validate(self) -> None:
-        from ..errors import ConfigError
-
-        if self.max_image_size < 0 or self.max_features < 100:
-            raise ConfigError("sfm.max_image_size must be >= 0 and sfm.max_features >= 100")
-        if self.exhaustive_up_to < 2 or self.retrieval_neighbours < 1 or self.sequential_neighbours < 0:
-            raise ConfigError("sfm.exhaustive_up_to must be >= 2, retrieval_neighbours >= 1, "
-                              "sequential_neighbours >= 0")
-        if self.camera_model not in ("SIMPLE_RADIAL", "RADIAL", "SIMPLE_PINHOLE", "OPENCV"):
-            raise ConfigError(f"sfm.camera_model must be a COLMAP model name, got {self.camera_model!r}")
-        if not 0 < self.min_registered <= 1:
-            raise ConfigError("sfm.min_registered must be in (0, 1]")
-        self.adjust.validate()
-
-
-def photo_pairs(num: int, settings: PhotoSettings, descriptors: Optional[np.ndarray] = None
+def photo_pairs(num: int, settings: SfMSettings, descriptors: Optional[np.ndarray] = None
                 ) -> list[tuple[int, int]]:
     """Pairs of positions (i < j) to match among ``num`` photos: all of them up to
     ``exhaustive_up_to`` photos; beyond, each photo with its ``retrieval_neighbours`` nearest in
@@ -98,8 +69,8 @@ def _global_descriptors(ws: Workspace, order: Sequence[int], seed: int) -> np.nd
     return vlad.fit_describe_features(descs)
 
 
-def map_photos(frames: Sequence[Frame], source, settings: PhotoSettings, work: Path,
-               threads: Optional[int] = None, progress=None) -> SparseModel:
+def map_photos(frames: Sequence[Frame], source, settings: SfMSettings, work: Path,
+               threads: Optional[int] = None, progress=None, seed: int = 0) -> SparseModel:
     """Register every photo of ``frames`` with COLMAP into one model, refined by :func:`adjust_model`.
 
     ``source``: the run's :class:`~colmap_vggtgs.io.FrameSource`; ``work``: an empty folder
@@ -111,6 +82,7 @@ def map_photos(frames: Sequence[Frame], source, settings: PhotoSettings, work: P
 
     settings.validate()
     threads = int(threads or cpu_threads())
+    adjust_settings = AdjustSettings.from_settings(settings, threads=threads)
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
     order = [int(f.index) for f in frames]
@@ -127,13 +99,13 @@ def map_photos(frames: Sequence[Frame], source, settings: PhotoSettings, work: P
         init_database(ws, order, model=settings.camera_model)
         extract_features(ws, order, settings.max_features, threads)
         step("features", 1)
-        desc = _global_descriptors(ws, order, settings.seed) if len(order) > settings.exhaustive_up_to else None
+        desc = _global_descriptors(ws, order, seed) if len(order) > settings.exhaustive_up_to else None
         pos_pairs = photo_pairs(len(order), settings, desc)
         match_pairs(ws, [(order[a], order[b]) for a, b in pos_pairs], threads)
         step("matching", 2)
         options = pycolmap.IncrementalPipelineOptions()
         options.num_threads = threads
-        options.random_seed = options.mapper.random_seed = options.triangulation.random_seed = int(settings.seed)
+        options.random_seed = options.mapper.random_seed = options.triangulation.random_seed = int(seed)
         options.multiple_models = True
         options.ba_refine_principal_point = False  # estimated once, in the final adjustment
         sparse = work / "sparse"
@@ -158,14 +130,15 @@ def map_photos(frames: Sequence[Frame], source, settings: PhotoSettings, work: P
         tri_dir.mkdir(exist_ok=True)
         tri_options = pycolmap.IncrementalPipelineOptions()
         tri_options.num_threads = threads
-        tri_options.random_seed = tri_options.triangulation.random_seed = int(settings.seed)
+        tri_options.random_seed = tri_options.triangulation.random_seed = int(seed)
 
         def retriangulate(r):
             sync_database_cameras(ws, r)
             return pycolmap.triangulate_points(r, ws.db_path, ws.image_dir, tri_dir, clear_points=False,
                                                options=tri_options)
 
-        rec, adjust = adjust_model(rec, settings.adjust, retriangulate=retriangulate)
+        rec, adjust = adjust_model(rec, adjust_settings, retriangulate=retriangulate)
+        rec.extract_colors_for_all_images(str(ws.image_dir))
         step("adjustment", 4)
     frame_of = ws.frame_of
     model = SparseModel.from_reconstruction(rec, frame_of, ws.size)

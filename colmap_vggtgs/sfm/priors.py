@@ -18,6 +18,7 @@ from typing import Sequence
 import numpy as np
 
 from ..errors import FrontendError
+from ..frontend.base import Frontend, build_prior
 from ..geometry import Sim3
 from ..types import Frame, WindowPrior
 from .model import SparseModel
@@ -97,22 +98,22 @@ def sparse_depth(shape: tuple[int, int], xy: np.ndarray, z: np.ndarray, conf: np
     return depth, confidence
 
 
-class ModelPriors:
+class ModelPriors(Frontend):
     """A frontend whose priors are cut from one :class:`SparseModel` (see the module doc).
 
-    ``working_size``: (W, H) of the window images the scheduler passes in."""
+    ``working_size``: (W, H) of the window images the scheduler passes in; ``splat``: each
+    observation's depth is written over a splat x splat neighbourhood (1: its pixel alone, one
+    Gaussian per measured keypoint at most; a photo SfM observes thousands per photo)."""
 
     name = PRIOR_SOURCE
 
-    def __init__(self, model: SparseModel, working_size: tuple[int, int], splat: int = 3) -> None:
+    def __init__(self, model: SparseModel, working_size: tuple[int, int], splat: int = 1) -> None:
         self.model = model
         self.working_size = (int(working_size[0]), int(working_size[1]))
         self.splat = int(splat)
         self._poses = model.cam_from_world()
 
     def infer(self, frames: list[Frame], images: np.ndarray) -> WindowPrior:
-        from ..frontend.base import build_prior
-
         images = np.asarray(images)
         S, H, W = images.shape[:3]
         if (W, H) != self.working_size:

@@ -129,8 +129,54 @@ def adjust_sequence(frames: Sequence[Frame], source, keyframe_poses: dict[int, n
     return model
 
 
-def _posed_reconstruction(ws: Workspace, poses: dict[int, np.ndarray], camera: Camera):
-    """A reconstruction with the database's camera (RADIAL) and the posed images, no points."""
+def triangulate_sequence(frames: Sequence[Frame], source, cam_from_world: dict[int, np.ndarray], camera: Camera,
+                         keyframes: Sequence[int], keyframe_pairs: Sequence[tuple[int, int]],
+                         settings: SequenceAdjustSettings, work: Path, threads: Optional[int] = None) -> SparseModel:
+    """Measured tracks for final poses: SIFT on every frame of ``cam_from_world`` ({frame index:
+    cam_from_world}, all held), matched between ``keyframe_pairs`` and each other frame with its
+    nearest keyframes, triangulated with those poses and ``camera`` (held too). Nothing moves:
+    the model is the run's poses and camera with real tracks and their real reprojection errors.
+    Raises RuntimeError when nothing triangulates."""
+    import pycolmap
+
+    threads = int(threads or cpu_threads())
+    tic = time.perf_counter()
+    order = sorted(cam_from_world)
+    by_index = {int(f.index): f for f in frames}
+    ws = make_workspace(Path(work), [by_index[i] for i in order], source, 0, threads=threads)
+    W, H = ws.size
+    kf = [k for k in sorted(keyframes) if k in cam_from_world]
+    others = [i for i in order if i not in set(kf)]
+    with colmap_output_to(Path(work) / "colmap.log"):
+        init_database(ws, order, camera, model="OPENCV")
+        extract_features(ws, order, settings.max_features, threads)
+        pairs = sorted(set(keyframe_pairs) | set(frame_partner_pairs(kf, others, settings.frame_partners)))
+        match_pairs(ws, pairs, threads)
+        rec = _posed_reconstruction(ws, cam_from_world, camera.scaled(W, H), model="OPENCV")
+        tri_dir = Path(work) / "triangulated"
+        tri_dir.mkdir(exist_ok=True)
+        rec = pycolmap.triangulate_points(rec, ws.db_path, ws.image_dir, tri_dir, clear_points=True,
+                                          options=_triangulation(settings, threads, loose=False))
+        if rec.num_points3D() == 0:
+            raise RuntimeError("no point could be triangulated from the frames' matches")
+        pycolmap.ObservationManager(rec).filter_all_points3D(settings.adjust.filter_max_reprojection_error,
+                                                             settings.adjust.filter_min_tri_angle)
+        rec.extract_colors_for_all_images(str(ws.image_dir))
+    model = SparseModel.from_reconstruction(rec, ws.frame_of, ws.size)
+    observing = sum(1 for im in rec.images.values() if im.has_pose and im.num_points3D > 0)
+    model.report = {"frames": len(order), "frames_observing": observing, "pairs": len(pairs),
+                    "points": int(rec.num_points3D()),
+                    "reprojection_error": float(rec.compute_mean_reprojection_error()),
+                    "mean_track_length": float(rec.compute_mean_track_length()),
+                    "seconds": round(time.perf_counter() - tic, 2)}
+    log.info("measured tracks: %d points3D over %d of %d frames (%d pairs, mean track %.1f, reprojection %.2f px) "
+             "in %.1f s", model.report["points"], observing, len(order), len(pairs),
+             model.report["mean_track_length"], model.report["reprojection_error"], model.report["seconds"])
+    return model
+
+
+def _posed_reconstruction(ws: Workspace, poses: dict[int, np.ndarray], camera: Camera, model: str = "RADIAL"):
+    """A reconstruction with the database's camera (``model``) and the posed images, no points."""
     import pycolmap
 
     from .workspace import camera_params
@@ -141,8 +187,8 @@ def _posed_reconstruction(ws: Workspace, poses: dict[int, np.ndarray], camera: C
     finally:
         db.close()
     rec = pycolmap.Reconstruction()
-    rec.add_camera_with_trivial_rig(pycolmap.Camera(model="RADIAL", width=ws.size[0], height=ws.size[1],
-                                                    params=camera_params(camera, "RADIAL"), camera_id=1))
+    rec.add_camera_with_trivial_rig(pycolmap.Camera(model=model, width=ws.size[0], height=ws.size[1],
+                                                    params=camera_params(camera, model), camera_id=1))
     frame_of = ws.frame_of
     for im in images:
         fi = frame_of[im.name]
