@@ -53,7 +53,7 @@ from typing import Optional
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT.parent / "shared" / "data"
+DATA = Path(os.environ.get("COLMAP_VGGTGS_DATA", ROOT.parent / "shared" / "data"))  # or --data-root
 
 log = logging.getLogger("benchmark")
 
@@ -66,19 +66,20 @@ class DataSet:
     camera: Optional[object] = None  # reference Camera, None: from the GT file
 
 
-def data_sets() -> dict[str, DataSet]:
+def data_sets(root: Path = DATA) -> dict[str, DataSet]:
     from colmap_vggtgs.camera import Camera
     from colmap_vggtgs.io.tum import TUM_FR1_FACTORY
 
+    d = Path(root)
     fr3 = Camera(640, 480, 535.4, 539.2, 320.1, 247.6)  # TUM fr3: pre-rectified (data README)
     return {
-        "fountain": DataSet("fountain", DATA / "strecha_fountain_p11" / "images",
-                            DATA / "strecha_fountain_p11" / "cameras_gt.json"),
-        "herzjesu": DataSet("herzjesu", DATA / "strecha_herz_jesus_p8" / "images",
-                            DATA / "strecha_herz_jesus_p8" / "cameras_gt.json"),
-        "temple": DataSet("temple", DATA / "middlebury_templering", DATA / "middlebury_templering" / "templeR_par.txt"),
-        "fr3": DataSet("fr3", DATA / "tum_fr3_office_17", DATA / "tum_fr3_office_17" / "groundtruth.txt", fr3),
-        "fr1": DataSet("fr1", DATA / "tum_fr1_rpy", DATA / "tum_fr1_rpy" / "groundtruth.txt", TUM_FR1_FACTORY),
+        "fountain": DataSet("fountain", d / "strecha_fountain_p11" / "images",
+                            d / "strecha_fountain_p11" / "cameras_gt.json"),
+        "herzjesu": DataSet("herzjesu", d / "strecha_herz_jesus_p8" / "images",
+                            d / "strecha_herz_jesus_p8" / "cameras_gt.json"),
+        "temple": DataSet("temple", d / "middlebury_templering", d / "middlebury_templering" / "templeR_par.txt"),
+        "fr3": DataSet("fr3", d / "tum_fr3_office_17", d / "tum_fr3_office_17" / "groundtruth.txt", fr3),
+        "fr1": DataSet("fr1", d / "tum_fr1_rpy", d / "tum_fr1_rpy" / "groundtruth.txt", TUM_FR1_FACTORY),
     }
 
 
@@ -293,6 +294,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--data", action="append", default=None,
                     help="data set name (fountain, herzjesu, temple, fr3, fr1) or image folder; repeatable")
     ap.add_argument("--gt", type=Path, help="ground truth for a --data folder (Strecha JSON, Middlebury par, TUM)")
+    ap.add_argument("--data-root", type=Path, default=DATA, help="where the named data sets are (../shared/data)")
     ap.add_argument("--frames", type=int, default=None, help="use only the first N frames")
     ap.add_argument("--out", type=Path, default=None, help="work folder (default: a temporary one)")
     ap.add_argument("--device", default="auto", help="auto | cpu | cuda")
@@ -308,7 +310,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(message)s")
     logging.getLogger("colmap_vggtgs").setLevel(logging.INFO if args.verbose else logging.WARNING)
 
-    known = data_sets()
+    known = data_sets(args.data_root)
     chosen = []
     for d in args.data or ["fountain", "herzjesu", "temple", "fr3"]:
         if d in known:
@@ -319,7 +321,7 @@ def main(argv: Optional[list[str]] = None) -> int:
             chosen.append(DataSet(Path(d).name, Path(d), args.gt))
     missing = [ds.name for ds in chosen if not ds.images.exists()]
     if missing:
-        sys.exit(f"error: data not found for {', '.join(missing)} (expected under {DATA})")
+        sys.exit(f"error: data not found for {', '.join(missing)} (expected under {args.data_root})")
     work = args.out or Path(tempfile.mkdtemp(prefix="cvgs_bench_"))
     work.mkdir(parents=True, exist_ok=True)
     dev = device_name(args.device)
