@@ -216,6 +216,9 @@ class GNASettings:
     # thresholds sit between same-scene and other-scene values measured (docs/experiments.md).
     # share of Gaussians with a counterpart (an overlap exists; the colour check rejects other scenes)
     min_inlier_fraction: float = 0.10
+    # a sequential join whose Gaussians (almost) never find a counterpart has no evidence behind
+    # it: it is re-made by a feature bridge between the submaps' nearest keyframes when one holds
+    min_join_fraction: float = 0.02
     min_color_correlation: float = 0.15  # luminance correlation of the counterpart pairs (the same scene)
 
     def validate(self) -> None:
@@ -224,6 +227,7 @@ class GNASettings:
         _check(self.max_log_scale_step > 0 and self.verify_max_log_scale > 0, "gna scale bounds must be > 0")
         _check(len(self.tau_schedule) >= 1, "gna.tau_schedule needs at least one bandwidth")
         _check(0 <= self.min_inlier_fraction <= 1, "gna.min_inlier_fraction must be in [0, 1]")
+        _check(0 <= self.min_join_fraction <= 1, "gna.min_join_fraction must be in [0, 1]")
         _check(-1 <= self.min_color_correlation <= 1, "gna.min_color_correlation must be in [-1, 1]")
 
 

@@ -167,6 +167,21 @@ def align_sequence(submaps: list[SubmapResult], source, settings: Settings, devi
                 g: GNAResult = fut.result() if fut is not None else align_consecutive(ref, src, settings.gna)
                 rel = g.ref_from_src
                 entry.update(kind="gna" if settings.gna.enabled else "camera_tied", **g.to_dict())
+                support = g.inlier_fraction if g.improved else g.inlier_fraction_init
+                if settings.gna.enabled and support < settings.gna.min_join_fraction:
+                    bridged, how = feature_bridge(ref, src, source, settings.loops.gap_min_inliers)
+                    why = (f"only {support:.1%} of the Gaussians found a counterpart "
+                           f"(gna.min_join_fraction {settings.gna.min_join_fraction:.0%})")
+                    if bridged is not None:
+                        rel = bridged
+                        log.warning("submaps %d -> %d: join not verified (%s); linked %s", ref.index, src.index,
+                                    why, how)
+                        report["breaks"].append({"ref": ref.index, "src": src.index, "link": how, "reason": why})
+                        entry.update(kind="bridge", link=how, reason=why)
+                    else:
+                        log.warning("submaps %d -> %d: join not verified (%s) and no feature bridge holds "
+                                    "(%s); kept", ref.index, src.index, why, how)
+                        entry.update(unverified=why)
             except AlignmentError as e:
                 log.warning("submaps %d -> %d: alignment failed (%s); identity link", ref.index, src.index, e)
                 report["breaks"].append({"ref": ref.index, "src": src.index, "message": str(e)})
@@ -200,16 +215,9 @@ def bridge_gap(ref: SubmapResult, src: SubmapResult, source, min_inliers: int = 
     """
     i_ref = int(np.argmax(ref.frame_indices))
     i_src = int(np.argmin(src.frame_indices))
-    why = ""
-    try:
-        imgs = source.load_many([int(ref.frame_indices[i_ref]), int(src.frame_indices[i_src])])
-        b = colmap_bridge(src, imgs[1], i_src, ref, imgs[0], i_ref, min_inliers=min_inliers)
-        if b.ok:
-            return b.matched_from_query, f"by feature matching (frames {ref.frame_indices[i_ref]} and " \
-                                         f"{src.frame_indices[i_src]}, {b.num_inliers} PnP inliers)"
-        why = b.message
-    except Exception as e:  # a best-effort link: never fatal
-        why = str(e)
+    rel, why = feature_bridge(ref, src, source, min_inliers)
+    if rel is not None:
+        return rel, why
     T_r = np.asarray(ref.cam_from_world[i_ref], np.float64)
     T_s = np.asarray(src.cam_from_world[i_src], np.float64)
     # Scale from the whole submaps' rendered depth (median of the per-frame medians), not from
@@ -220,6 +228,24 @@ def bridge_gap(ref: SubmapResult, src: SubmapResult, source, min_inliers: int = 
     c_r = se3_inverse(T_r)[:3, 3]
     c_s = se3_inverse(T_s)[:3, 3]
     return Sim3(scale, R, c_r - scale * R @ c_s), f"by pose continuity (feature bridge failed: {why})"
+
+
+def feature_bridge(ref: SubmapResult, src: SubmapResult, source,
+                   min_inliers: int = 20) -> tuple[Optional[Sim3], str]:
+    """``(ref_from_src, how)`` from the feature bridge of loop closure between ``ref``'s last
+    keyframe and ``src``'s first (matches lifted with ``ref``'s rendered depth, PnP in ``src``'s
+    frame, scale from ``src``'s depth; at least ``min_inliers`` PnP inliers), or ``(None, why not)``."""
+    i_ref = int(np.argmax(ref.frame_indices))
+    i_src = int(np.argmin(src.frame_indices))
+    try:
+        imgs = source.load_many([int(ref.frame_indices[i_ref]), int(src.frame_indices[i_src])])
+        b = colmap_bridge(src, imgs[1], i_src, ref, imgs[0], i_ref, min_inliers=min_inliers)
+        if b.ok:
+            return b.matched_from_query, f"by feature matching (frames {ref.frame_indices[i_ref]} and " \
+                                         f"{src.frame_indices[i_src]}, {b.num_inliers} PnP inliers)"
+        return None, b.message
+    except Exception as e:  # a best-effort link: never fatal
+        return None, str(e)
 
 
 def _median_depth(res: SubmapResult) -> float:
