@@ -181,6 +181,15 @@ def input_stamps(images: Path) -> dict[str, float]:
 
 
 # -- runs ------------------------------------------------------------------------------------
+def sampson(rec_dir: Path, matches) -> dict:
+    """The GT-free check of a model: independent SIFT matches' Sampson distances (px)."""
+    import pycolmap
+
+    from colmap_vggtgs.eval.epipolar import epipolar_check
+
+    return epipolar_check(pycolmap.Reconstruction(str(rec_dir)), None, matches=matches)
+
+
 def run_ours(images: Path, out: Path, args) -> dict:
     import pycolmap
 
@@ -200,9 +209,13 @@ def run_ours(images: Path, out: Path, args) -> dict:
     rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
     poses, cam = model_poses(rec)
     summ = result.summary
+    from colmap_vggtgs.eval.epipolar import match_sequence
+
+    matches = match_sequence(out / "images", sorted(input_stamps(images)))
     return {"wall_s": wall, "poses": poses, "camera": cam, "points3D": int(rec.num_points3D()),
             "keyframes": keyframe_names(out, input_stamps(images)), "summary": summ,
-            "timings": summ.get("timings", {})}
+            "timings": summ.get("timings", {}), "matches": matches,
+            "sampson": sampson(out / "sparse" / "0", matches)}
 
 
 def keyframe_names(out: Path, stamps: dict[str, float]) -> set[str]:
@@ -218,16 +231,20 @@ def keyframe_names(out: Path, stamps: dict[str, float]) -> set[str]:
     return {names[int(np.argmin(np.abs(st - x)))] for x in t}
 
 
-def run_pycolmap(images: Path, names: list[str], work: Path, model: str) -> dict:
+def run_pycolmap(images: Path, names: list[str], work: Path, model: str, matches=None) -> dict:
     from colmap_vggtgs.eval.compare import run_colmap_sfm
 
     t0 = time.perf_counter()
     rec, timings, matcher = run_colmap_sfm(images, names, work, camera_model=model)
     wall = time.perf_counter() - t0
     if rec is None:
-        return {"wall_s": wall, "poses": {}, "camera": None, "points3D": 0, "matcher": matcher}
+        return {"wall_s": wall, "poses": {}, "camera": None, "points3D": 0, "matcher": matcher, "sampson": {}}
     poses, cam = model_poses(rec)
-    return {"wall_s": wall, "poses": poses, "camera": cam, "points3D": int(rec.num_points3D()), "matcher": matcher}
+    from colmap_vggtgs.eval.epipolar import epipolar_check
+
+    check = epipolar_check(rec, None, matches=matches) if matches is not None else {}
+    return {"wall_s": wall, "poses": poses, "camera": cam, "points3D": int(rec.num_points3D()), "matcher": matcher,
+            "sampson": check}
 
 
 def fmt(v, f="{:.4f}") -> str:
@@ -243,8 +260,15 @@ def git_commit() -> str:
 
 
 DOC_HEADER = ("| data | frames | device | command | ours: ATE all / keyframes (m) | ours: focal err, calib err "
-              "| ours: points3D | ours: time | pycolmap: model, registered, ATE (m) | pycolmap: focal err, calib err "
-              "| pycolmap: points3D | pycolmap: time | date, commit |")
+              "| ours: points3D | ours: Sampson median, within 1 px | ours: time | pycolmap: model, registered, ATE (m) "
+              "| pycolmap: focal err, calib err | pycolmap: points3D | pycolmap: Sampson median, within 1 px "
+              "| pycolmap: time | date, commit |")
+
+
+def _sampson_cell(sp: dict) -> str:
+    if not sp or not sp.get("matches"):
+        return "-"
+    return f"{sp['median_px']:.3f} px, {100 * sp['within_1px']:.1f} %"
 
 
 def doc_rows(results: list[dict]) -> list[tuple[str, str]]:
@@ -259,10 +283,11 @@ def doc_rows(results: list[dict]) -> list[tuple[str, str]]:
                 r["data"], str(r["frames"]), r["device"], f"`{r['command']}`",
                 f"{fmt(o.get('ate_m'))} / {fmt(o.get('ate_keyframes_m'))}",
                 f"{fmt(o.get('focal_err_pct'), '{:.3f}')} %, {fmt(o.get('calib_err_px'), '{:.2f}')} px",
-                str(o["points3D"]), f"{o['wall_s']:.0f} s",
+                str(o["points3D"]), _sampson_cell(o.get("sampson")), f"{o['wall_s']:.0f} s",
                 f"{b['model']}, {b['posed']}/{r['frames']}, {fmt(b.get('ate_m'))}",
                 f"{fmt(b.get('focal_err_pct'), '{:.3f}')} %, {fmt(b.get('calib_err_px'), '{:.2f}')} px",
-                str(b["points3D"]), f"{b['wall_s']:.0f} s", f"{r['date']}, {r['commit']}"]) + " |"))
+                str(b["points3D"]), _sampson_cell(b.get("sampson")), f"{b['wall_s']:.0f} s",
+                f"{r['date']}, {r['commit']}"]) + " |"))
     return rows
 
 
@@ -281,7 +306,7 @@ def write_docs(path: Path, results: list[dict]) -> None:
 
     def key(row: str) -> str:
         cells = [c.strip() for c in row.strip().strip("|").split("|")]
-        model = cells[8].split(",")[0].strip() if len(cells) > 8 else ""
+        model = cells[9].split(",")[0].strip() if len(cells) > 9 else ""
         return f"{cells[0]}|{cells[3].strip('`')}|{cells[2]}|{model}"
 
     kept = [ln for ln in body if key(ln) not in new]
@@ -335,23 +360,29 @@ def main(argv: Optional[list[str]] = None) -> int:
         print(f"== {ds.name}: {len(stamps)} frames from {images} on {dev}", flush=True)
         ours = run_ours(images, work / f"{ds.name}_ours", args)
         o = {**score(ours["poses"], ours["camera"], ds, stamps, ours["keyframes"]), "wall_s": ours["wall_s"],
-             "points3D": ours["points3D"]}
+             "points3D": ours["points3D"], "sampson": ours["sampson"]}
         r = {"data": ds.name, "frames": len(stamps), "device": dev, "command": command, "ours": o,
              "baselines": [], "date": datetime.date.today().isoformat(), "commit": git_commit(),
              "input_kind": ours["summary"].get("input_kind")}
         print(f"   ours: {fmt(o.get('ate_m'))} m ATE over {o['gt_matched']} posed, keyframes "
               f"{fmt(o.get('ate_keyframes_m'))} m, focal {fmt(o.get('focal_err_pct'), '{:.3f}')} %, calib "
               f"{fmt(o.get('calib_err_px'), '{:.2f}')} px, {o['points3D']} points3D, {o['wall_s']:.1f} s", flush=True)
+        sp = o["sampson"]
+        print(f"   ours, GT-free: independent SIFT matches (each frame with its next 3, {sp.get('matches', 0)}): "
+              f"Sampson median {fmt(sp.get('median_px'), '{:.3f}')} px, {fmt(100 * sp.get('within_1px', float('nan')), '{:.1f}')} % "
+              f"within 1 px", flush=True)
         stages = {k: v for k, v in (ours["timings"] or {}).items() if not k.endswith("_task_total") and k != "total"}
         print("   stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in stages.items()), flush=True)
         for m in models:
-            b = run_pycolmap(images, list(stamps), work / f"{ds.name}_pycolmap_{m}", m)
+            b = run_pycolmap(images, list(stamps), work / f"{ds.name}_pycolmap_{m}", m, ours["matches"])
             sb = {**score(b["poses"], b["camera"], ds, stamps), "wall_s": b["wall_s"], "points3D": b["points3D"],
-                  "model": m, "posed": len(b["poses"])}
+                  "model": m, "posed": len(b["poses"]), "sampson": b["sampson"]}
             r["baselines"].append(sb)
             print(f"   pycolmap {m}: {fmt(sb.get('ate_m'))} m ATE over {sb['posed']}/{len(stamps)} registered, "
                   f"focal {fmt(sb.get('focal_err_pct'), '{:.3f}')} %, calib {fmt(sb.get('calib_err_px'), '{:.2f}')} px, "
-                  f"{sb['points3D']} points3D, {sb['wall_s']:.1f} s", flush=True)
+                  f"{sb['points3D']} points3D, {sb['wall_s']:.1f} s; Sampson median "
+                  f"{fmt(sb['sampson'].get('median_px'), '{:.3f}')} px, "
+                  f"{fmt(100 * sb['sampson'].get('within_1px', float('nan')), '{:.1f}')} % within 1 px", flush=True)
         results.append(r)
     print()
     print(f"device: {dev}; command: {command}")
