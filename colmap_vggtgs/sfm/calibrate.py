@@ -9,8 +9,10 @@ The camera is refined in COLMAP's RADIAL model (one focal length, principal poin
   gives its estimate and covariance; a Gaussian prior at the image centre (standard deviation
   ``principal_point_prior`` of the longer side, the spread of real lenses) is combined with it
   (``(S^-1 + P^-1)^-1 (S^-1 pp + P^-1 c)``), so a well-observed point keeps its estimate and a
-  poorly observed one (a narrow field of view, one viewing direction) stays near the centre. The
-  point is then held there while everything else is adjusted again.
+  poorly observed one (a narrow field of view, one viewing direction) stays near the centre. An
+  estimate more than three prior sigmas off the centre is taken for a degeneracy (the
+  covariance of a free adjustment is optimistic) and the centre is kept. The point is then held
+  there while everything else is adjusted again.
 
 The written camera is COLMAP ``OPENCV`` with fx = fy and p1 = p2 = 0 (:func:`opencv_camera`).
 """
@@ -28,6 +30,7 @@ from ..camera import Camera
 log = logging.getLogger(__name__)
 
 PrincipalPointMode = Literal["auto", "on", "off"]
+IMPLAUSIBLE_SIGMAS = 3.0  # a principal point this many prior sigmas off the centre is not believed
 
 
 @dataclass
@@ -217,10 +220,17 @@ def adjust_model(rec, settings: AdjustSettings, retriangulate=None, principal_po
         report.principal_point_free = pp.tolist()
         report.principal_point_std = np.sqrt(np.clip(np.diag(cov), 0, None)).tolist() \
             if np.all(np.isfinite(cov)) else None
+        prior_std = settings.principal_point_prior * max(W, H)
         if settings.principal_point == "on":
             keep = pp
         else:
-            keep = combine_with_prior(pp, cov, centre, settings.principal_point_prior * max(W, H))
+            keep = combine_with_prior(pp, cov, centre, prior_std)
+            if np.any(np.abs(keep - centre) > IMPLAUSIBLE_SIGMAS * prior_std):
+                # farther from the centre than lenses put it: a degenerate estimate (its
+                # covariance is too optimistic to say so, docs/experiments.md), not a principal point
+                report.notes.append(f"principal point estimate ({keep[0]:.1f}, {keep[1]:.1f}) more than "
+                                    f"{IMPLAUSIBLE_SIGMAS:g} prior sigmas from the centre: held at the centre")
+                keep = centre
         params = list(rec.cameras[cam_id].params)
         params[1:3] = [float(keep[0]), float(keep[1])]
         rec.cameras[cam_id].params = params
