@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Literal, Optional, get_args
@@ -46,6 +47,7 @@ class InputSettings:
         _check(self.stride >= 1, "input.stride must be >= 1")
         _check(self.video_fps is None or self.video_fps > 0, "input.video_fps must be > 0")
         _check(self.max_frames >= 0, "input.max_frames must be >= 0")
+        _check_numbers(self, "input.")
 
 
 @dataclass
@@ -64,6 +66,9 @@ class KeyframeSettings:
         _check(self.max_corners >= self.min_tracks, "keyframes.max_corners must be >= min_tracks")
         _check(self.track_width >= 0, "keyframes.track_width must be >= 0")
         _check(self.fb_max_error > 0, "keyframes.fb_max_error must be > 0")
+        _check(self.reference_width >= 1, "keyframes.reference_width must be >= 1")
+        _check(self.last_frame_fraction >= 0, "keyframes.last_frame_fraction must be >= 0")
+        _check_numbers(self, "keyframes.")
 
 
 @dataclass
@@ -115,6 +120,9 @@ class FrontendSettings:
         _check(self.colmap_max_depth_ratio == 0 or self.colmap_max_depth_ratio > 1,
                "frontend.colmap_max_depth_ratio must be > 1 (0: off)")
         _check(self.colmap_workers >= 0, "frontend.colmap_workers must be >= 0 (0: automatic)")
+        _check(self.vggt_chunk >= 1, "frontend.vggt_chunk must be >= 1")
+        _check(self.colmap_max_features >= 1, "frontend.colmap_max_features must be >= 1")
+        _check_numbers(self, "frontend.")
 
 
 @dataclass
@@ -186,6 +194,20 @@ class BASettings:
         _check_choice(self.render_backend, RenderBackend, "ba.render_backend")
         _check(self.views_per_iter >= 0, "ba.views_per_iter must be >= 0")
         _check(0 < self.nan_lr_factor <= 1, "ba.nan_lr_factor must be in (0, 1]")
+        _check(min(self.lambda_depth, self.lambda_iso, self.tau_depth, self.weight_decay) >= 0,
+               "ba.lambda_depth, ba.lambda_iso, ba.tau_depth and ba.weight_decay must be >= 0")
+        _check(self.c_max > 0 and self.eps > 0, "ba.c_max and ba.eps must be > 0")
+        _check(0 <= self.black_threshold < 1, "ba.black_threshold must be in [0, 1)")
+        _check(min(self.densify_from, self.densify_until, self.densify_every) >= 0,
+               "ba.densify_from, ba.densify_until and ba.densify_every must be >= 0 (densify_every 0: never)")
+        _check(self.densify_grad_threshold >= 0 and self.densify_percent_dense > 0 and self.prune_scale > 0,
+               "ba.densify_grad_threshold must be >= 0, ba.densify_percent_dense and ba.prune_scale > 0")
+        _check(0 <= self.prune_opacity < 1, "ba.prune_opacity must be in [0, 1)")
+        _check(self.max_gaussians >= 1, "ba.max_gaussians must be >= 1")
+        _check(self.max_nan_reverts >= 1, "ba.max_nan_reverts must be >= 1")
+        _check(self.render_tile_size >= 0, "ba.render_tile_size must be >= 0 (0: the backend's default)")
+        _check_seed(self.seed, "ba.seed")
+        _check_numbers(self, "ba.")
 
 
 @dataclass
@@ -219,6 +241,16 @@ class GNASettings:
         _check(len(self.tau_schedule) >= 1, "gna.tau_schedule needs at least one bandwidth")
         _check(0 <= self.min_inlier_fraction <= 1, "gna.min_inlier_fraction must be in [0, 1]")
         _check(-1 <= self.min_color_correlation <= 1, "gna.min_color_correlation must be in [-1, 1]")
+        _check(0 <= self.min_opacity <= 1, "gna.min_opacity must be in [0, 1]")
+        _check(0 < self.scale_quantile <= 1, "gna.scale_quantile must be in (0, 1]")
+        _check(self.max_gaussians >= 1 and self.iterations_per_stage >= 1 and self.min_selected >= 1,
+               "gna.max_gaussians, gna.iterations_per_stage and gna.min_selected must be >= 1")
+        _check(self.eps > 0 and self.u_tol > 0 and self.inlier_mahalanobis > 0,
+               "gna.eps, gna.u_tol and gna.inlier_mahalanobis must be > 0")
+        _check(self.lambda_det >= 0 and self.lambda_sp >= 0, "gna.lambda_det and gna.lambda_sp must be >= 0")
+        _check(all(isinstance(t, (int, float)) and not isinstance(t, bool) and t > 0 for t in self.tau_schedule),
+               f"gna.tau_schedule must hold bandwidths > 0, got {list(self.tau_schedule)!r}")
+        _check_numbers(self, "gna.")
 
 
 @dataclass
@@ -240,6 +272,8 @@ class LoopSettings:
         _check(self.tau_s > 0 and self.tau_L > 0, "loops.tau_s and loops.tau_L must be > 0")
         _check(self.min_submap_gap >= 2, "loops.min_submap_gap must be >= 2")
         _check(self.gap_min_inliers >= 6, "loops.gap_min_inliers must be >= 6 (PnP needs them)")
+        _check(self.tau_r > 0 and self.max_rotation_deg > 0, "loops.tau_r and loops.max_rotation_deg must be > 0")
+        _check_numbers(self, "loops.")
 
 
 @dataclass
@@ -257,6 +291,10 @@ class PoseGraphSettings:
         _check_choice(self.loop_loss, LoopLoss, "pose_graph.loop_loss")
         _check(self.prior_weight > 0 and self.loop_huber > 0, "pose_graph weights must be > 0")
         _check(self.outer_iterations >= 1, "pose_graph.outer_iterations must be >= 1")
+        _check(self.max_iterations >= 1, "pose_graph.max_iterations must be >= 1")
+        _check(min(self.translation_weight, self.rotation_weight, self.scale_weight) > 0,
+               "pose_graph translation, rotation and scale weights must be > 0")
+        _check_numbers(self, "pose_graph.")
 
 
 @dataclass
@@ -309,6 +347,11 @@ class GlobalBASettings:
                "global_ba.min_registered must be in (0, 1], min_keyframes >= 3")
         _check(self.covisible_pairs >= 0 and 0 < self.covisible_overlap <= 1,
                "global_ba.covisible_pairs must be >= 0 and covisible_overlap in (0, 1]")
+        _check(self.max_iterations >= 1 and self.function_tolerance >= 0,
+               "global_ba.max_iterations must be >= 1 and function_tolerance >= 0")
+        _check(self.filter_min_tri_angle >= 0 and self.max_reprojection_error > 0,
+               "global_ba.filter_min_tri_angle must be >= 0 and max_reprojection_error > 0")
+        _check_numbers(self, "global_ba.")
 
 
 @dataclass
@@ -333,6 +376,10 @@ class TrackingSettings:
         _check(self.batch_size >= 1, "tracking.batch_size must be >= 1")
         _check(0 < self.lr_final_factor <= 1, "tracking.lr_final_factor must be in (0, 1]")
         _check_choice(self.optimizer, TrackingOptimizer, "tracking.optimizer")
+        _check(self.pyramid_levels >= 1, "tracking.pyramid_levels must be >= 1")
+        _check(0 <= self.min_alpha <= 1, "tracking.min_alpha must be in [0, 1]")
+        _check(0 <= self.black_threshold < 1, "tracking.black_threshold must be in [0, 1)")
+        _check_numbers(self, "tracking.")
 
 
 @dataclass
@@ -347,6 +394,9 @@ class ExportSettings:
 
     def validate(self) -> None:
         _check_choice(self.camera_model, ExportCameraModel, "export.camera_model")
+        _check(self.max_points >= 0, "export.max_points must be >= 0")
+        _check(0 <= self.min_point_opacity <= 1, "export.min_point_opacity must be in [0, 1]")
+        _check_numbers(self, "export.")
 
 
 @dataclass
@@ -374,10 +424,13 @@ class Settings:
     def validate(self) -> None:
         _check(self.device in get_args(DeviceName) or self.device.startswith("cuda:"),
                f"device must be {_either(DeviceName)}, got {self.device!r}")
+        _check_seed(self.seed, "seed")
         for f in fields(self):
             v = getattr(self, f.name)
-            if is_dataclass(v) and hasattr(v, "validate"):
-                v.validate()
+            if is_dataclass(v):
+                _check_numbers(v, f.name + ".")  # also sections without a validate() of their own
+                if hasattr(v, "validate"):
+                    v.validate()
 
     # -- construction ---------------------------------------------------------
     @classmethod
@@ -505,6 +558,29 @@ def _check(cond: bool, msg: str) -> None:
         raise ConfigError(msg)
 
 
+# numpy's legacy seeding (np.random.seed) takes 0 .. 2**32 - 1
+MAX_SEED = 2**32 - 1
+
+
+def _check_seed(seed: int, name: str) -> None:
+    _check(not isinstance(seed, bool) and isinstance(seed, int) and 0 <= seed <= MAX_SEED,
+           f"{name} must be an integer in 0..{MAX_SEED}, got {seed!r}")
+
+
+def _check_numbers(section, prefix: str) -> None:
+    """Every number of a settings section is finite (a NaN passes every ``<`` / ``>`` check and an
+    infinity most of them), and every learning rate (``lr_*``) is >= 0."""
+    for f in fields(section):
+        v = getattr(section, f.name)
+        values = v if isinstance(v, (tuple, list)) else (v,)
+        for x in values:
+            if isinstance(x, bool) or not isinstance(x, (int, float)):
+                continue
+            _check(math.isfinite(x), f"{prefix}{f.name} must be a finite number, got {x!r}")
+            if f.name.startswith("lr_"):
+                _check(x >= 0, f"{prefix}{f.name} is a learning rate and must be >= 0, got {x!r}")
+
+
 def _either(choices) -> str:
     """``"a, b or c"`` for a Literal."""
     names = list(get_args(choices))
@@ -566,8 +642,10 @@ def _build(cls, d: dict, path: str):
         obj = cls(**kwargs)
     except TypeError as e:
         raise ConfigError(f"bad settings for {path or 'root'}: {e}") from e
-    if path and hasattr(obj, "validate"):
-        obj.validate()
+    if path:
+        _check_numbers(obj, path)
+        if hasattr(obj, "validate"):
+            obj.validate()
     return obj
 
 
@@ -579,7 +657,8 @@ def _coerce(v, default, key: str):
             raise ConfigError(f"setting {key!r} must be true or false, got {v!r}")
         return v
     if isinstance(default, int):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or int(v) != v:
+        if (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+                or int(v) != v):
             raise ConfigError(f"setting {key!r} must be an integer, got {v!r}")
         return int(v)
     if isinstance(default, float):
