@@ -7,6 +7,10 @@ Vertex properties, all float32, binary little-endian, in this order::
 
 * ``f_rest`` is channel-major as in 3DGS (``features_rest.transpose(1, 2).flatten(1)``):
   all K higher-order coefficients of R, then those of G, then B; K = (degree + 1)^2 - 1.
+* The degree written is 3 by default (K = 15, 45 ``f_rest``) whatever degree was fitted,
+  the coefficients above the fitted degree zero: the original 3DGS ``GaussianModel.load_ply``
+  asserts exactly ``3 * ((max_sh_degree + 1)^2 - 1)`` of them at its default ``sh_degree=3``,
+  and gsplat and the viewers take the degree from the count.
 * ``opacity`` is the logit, ``scale_*`` the log standard deviations, ``rot_*`` a unit
   quaternion (w, x, y, z); normals are zero (3DGS writes zeros too).
 * Means are in the frame of the Gaussians passed in (the COLMAP world frame for
@@ -37,11 +41,18 @@ def gaussian_ply_attributes(num_rest: int) -> list[str]:
             + ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"])
 
 
-def write_gaussians_ply(path: str | os.PathLike, gaussians_world: Gaussians) -> Path:
+PLY_SH_DEGREE = 3  # what the original 3DGS and the viewers read at their defaults
+
+
+def write_gaussians_ply(path: str | os.PathLike, gaussians_world: Gaussians, sh_degree: int = PLY_SH_DEGREE) -> Path:
     """Write ``gaussians_world`` (N Gaussians) to ``path`` atomically. Returns the path.
 
-    Non-finite Gaussians are dropped (a trainer would crash on them).
+    ``sh_degree``: the SH degree of the file (0..3): coefficients the Gaussians do not have are
+    zero, those above it are left out. Non-finite Gaussians are dropped (a trainer would crash
+    on them).
     """
+    if sh_degree not in (0, 1, 2, 3):
+        raise ExportError(f"the PLY's SH degree must be 0..3, got {sh_degree!r}")
     from plyfile import PlyData, PlyElement
 
     g = gaussians_world
@@ -52,8 +63,11 @@ def write_gaussians_ply(path: str | os.PathLike, gaussians_world: Gaussians) -> 
     quats = quats / np.where(norm > 1e-12, norm, 1.0)
     quats[norm[:, 0] <= 1e-12] = (1.0, 0.0, 0.0, 0.0)
     rest = _np(g.sh_rest)
-    K = rest.shape[1] if rest.ndim == 3 else 0
-    rest = rest.reshape(n, K, 3).transpose(0, 2, 1).reshape(n, 3 * K)  # channel-major
+    fitted = rest.shape[1] if rest.ndim == 3 else 0
+    K = (sh_degree + 1) ** 2 - 1
+    padded = np.zeros((n, K, 3))
+    padded[:, :min(K, fitted)] = rest.reshape(n, fitted, 3)[:, :K]
+    rest = padded.transpose(0, 2, 1).reshape(n, 3 * K)  # channel-major
     cols = [means, np.zeros((n, 3)), _np(g.sh_dc).reshape(n, 3), rest,
             _np(g.opacity_logits).reshape(n, 1), _np(g.log_scales).reshape(n, 3), quats]
     data = np.concatenate(cols, axis=1)

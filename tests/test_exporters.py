@@ -263,7 +263,7 @@ def test_gaussians_ply_layout_and_round_trip(synth, model, tmp_path):
     gen = torch.Generator().manual_seed(1)
     g1 = Gaussians(g.means, torch.randn(n, 4, generator=gen), g.log_scales, g.opacity_logits, g.sh_dc,
                    torch.randn(n, K, 3, generator=gen))
-    path = write_gaussians_ply(tmp_path / "gaussians.ply", g1)
+    path = write_gaussians_ply(tmp_path / "gaussians.ply", g1, sh_degree=1)
     ply = PlyData.read(str(path))
     assert ply.elements[0].name == "vertex" and not ply.text and ply.byte_order == "<"
     v = ply["vertex"].data
