@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import errno
 import logging
+import signal
 import sys
 from pathlib import Path
 from typing import Optional, Sequence, get_args
@@ -67,6 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--allow-mixed-sizes", action="store_true",
                    help="resize frames whose size differs from the first frame's instead of failing")
     r.add_argument("--no-undistorted", action="store_true", help="skip OUT/undistorted")
+    r.add_argument("--sh-degree", type=int, choices=(0, 1, 2, 3),
+                   help="spherical-harmonics degree the bundle adjustment fits (default 0: view-independent "
+                        "colour); OUT/gaussians.ply always has degree 3, zeros above the fitted degree")
     r.add_argument("--workers", type=int, default=1, help="parallel submap workers (Ray; 1: in process)")
     r.add_argument("--ray-address", help="address of an existing Ray cluster")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
@@ -127,6 +131,7 @@ def _settings_from_args(args):
             put("export", "per_submap_cameras", True)
         if args.no_undistorted:
             put("export", "undistorted", False)
+        put("ba", "sh_degree", args.sh_degree)
     for section, values in parse_set_items(args.set).items():
         ov.setdefault(section, {}).update(values)
     user_keys = {(sec, k) for sec, v in ov.items() if isinstance(v, dict) for k in v} | config_keys
@@ -168,13 +173,32 @@ def _setup_console_logging(verbose: bool) -> None:
     root.propagate = False
 
 
-def _cmd_reconstruct(args) -> int:
-    from colmap_vggtgs.exporters.report import format_summary_table
-    from colmap_vggtgs.pipeline import reconstruct
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``timeout``, ``docker stop``, systemd), handled as Ctrl-C is."""
 
+
+def _on_sigterm(signum, frame) -> None:
+    raise Terminated()
+
+
+def _handle_sigterm() -> None:
+    """SIGTERM ends a command the way Ctrl-C does (one line, exit 143, no native stack trace).
+
+    Called after the native libraries are imported: importing pycolmap (through pyceres) installs
+    glog's failure handler for SIGTERM, which prints a native stack trace and kills the process."""
+    import pycolmap  # noqa: F401  (its import is what replaces the handler)
+
+    signal.signal(signal.SIGTERM, _on_sigterm)
+
+
+def _cmd_reconstruct(args) -> int:
     settings, user_keys = _settings_from_args(args)
     if args.overwrite and args.resume:
         raise InputError("--overwrite and --resume exclude each other: choose one")
+    _handle_sigterm()
+    from colmap_vggtgs.exporters.report import format_summary_table
+    from colmap_vggtgs.pipeline import reconstruct
+
     result = reconstruct(args.images, args.out, settings, overwrite=args.overwrite, resume=args.resume,
                          progress=not args.quiet, user_keys=user_keys, workers=args.workers,
                          ray_address=args.ray_address)
@@ -191,6 +215,7 @@ def _cmd_evaluate(args) -> int:
 
 
 def _cmd_compare(args) -> int:
+    _handle_sigterm()
     from colmap_vggtgs.eval.compare import compare_with_colmap
 
     compare_with_colmap(args.out, images_dir=args.images, gt=args.gt, gt_calib=args.gt_calib,
@@ -215,9 +240,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except ColmapVggtgsError as e:
         print(f"error: {_one_line(str(e))}", file=sys.stderr)
         return e.exit_code
-    except KeyboardInterrupt:
-        print("error: interrupted; rerun with --resume to continue", file=sys.stderr)
-        return 130
+    except BrokenPipeError:  # the output went into a pipe that closed (| head): not an error of ours
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+    except KeyboardInterrupt as e:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second SIGTERM while this one is reported
+        how = "terminated (SIGTERM)" if isinstance(e, Terminated) else "interrupted"
+        again = "; rerun with --resume to continue" if args.command == "reconstruct" else ""
+        print(f"error: {how}{again}", file=sys.stderr)
+        return 143 if isinstance(e, Terminated) else 130
     except OSError as e:
         if e.errno in (errno.ENOSPC, errno.EDQUOT):
             print(f"error: no space left on the device while writing {e.filename or 'the outputs'}; "
@@ -225,6 +258,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             return 2
         if e.errno in (errno.EACCES, errno.EROFS, errno.EPERM):
             print(f"error: cannot write {e.filename}: {e.strerror}", file=sys.stderr)
+            return 2
+        if e.errno in (errno.ENOTDIR, errno.EISDIR, errno.ENAMETOOLONG):
+            print(f"error: {e.strerror}: {e.filename}", file=sys.stderr)
             return 2
         raise
 

@@ -86,11 +86,19 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
     if frontend is not None and not isinstance(frontend, Frontend):
         raise TypeError(f"frontend must subclass colmap_vggtgs.frontend.Frontend, got {type(frontend).__name__}")
     t_start = time.perf_counter()
-    state = runfolder.prepare(out_dir, input_path, overwrite=overwrite, resume=resume)
-    with run_log(out_dir), ExitStack() as running:  # closes what the run started, whatever happens
+    with runfolder.EarlyLog() as early:  # the request is checked before OUT is created or touched
+        runfolder.check_output_path(out_dir)
         device = resolve_device(settings.device)
         settings = settings_for_device(settings, device.type, user_keys)
+        runfolder.check_run_options(settings, workers=workers, ray_address=ray_address,
+                                    frontend_given=frontend is not None)
+        source = read_frames(input_path, settings.input)  # 1. frames
+    with runfolder.open_run(out_dir, input_path, overwrite=overwrite, resume=resume, fingerprint=source.fingerprint(),
+                            settings_dict=settings.to_dict()) as state, \
+            run_log(out_dir) as log_file, ExitStack() as running:  # closes what the run started, whatever happens
+        early.replay(log_file)
         timer = Timer(cuda=device.type == "cuda")
+        timer.add("read_frames", early.seconds)
         if state.get("settings_hash") and resume:
             log.info("resuming the run in %s", out_dir)
         torch.manual_seed(settings.seed)
@@ -99,9 +107,6 @@ def reconstruct(input_path: Path, out_dir: Path, settings: Settings, *, overwrit
         runfolder.update_state(out_dir, input=str(input_path.resolve()), complete=False, stage="frames",
                                device=str(device))
 
-        # 1. frames
-        with timer.stage("read_frames"):
-            source = read_frames(input_path, settings.input)
         frames = source.frames
         executor = running.enter_context(closing(start_executor(settings, device, source, out_dir, resume,
                                                                 workers, ray_address)))

@@ -132,6 +132,7 @@ def test_existing_run_is_refused_without_overwrite_or_resume(tmp_path, capsys):
 
 def test_foreign_folder_is_never_overwritten(tmp_path, capsys):
     _write_png(tmp_path / "in" / "a.png")
+    _write_png(tmp_path / "in" / "b.png", seed=1)  # a valid input: the folder is checked after it
     out = tmp_path / "out"
     out.mkdir()
     (out / "thesis.tex").write_text("precious")

@@ -430,7 +430,7 @@ def test_full_disk_becomes_export_error(synth, model, tmp_path):
         f.truncate(1000)
     with pytest.raises(ExportError, match="failed"):
         verify_model(bad, info.num_images, info.num_points3D)
-    with pytest.raises(ExportError, match="No space left"):
+    with pytest.raises(ExportError, match="(?i)no space left"):
         with staging(tmp_path / "x.bin") as tmp:
             tmp.write_bytes(b"123")
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))

@@ -9,6 +9,7 @@ message; the temporary is removed.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import logging
 import math
@@ -25,6 +26,19 @@ from colmap_vggtgs.errors import ExportError
 log = logging.getLogger(__name__)
 
 TMP_PREFIX = ".tmp-"
+
+
+def write_failure(final: str | os.PathLike, e: BaseException) -> ExportError:
+    """The ExportError for a failed write of ``final``: a full disk says to free space and
+    resume (as the CLI says for any ENOSPC), anything else names the system's reason. ``e``:
+    the OSError, or a library's error that wraps one (safetensors' SafetensorError)."""
+    code = getattr(e, "errno", None)
+    text = str(e)
+    if code in (errno.ENOSPC, errno.EDQUOT) or "No space left" in text or "StorageFull" in text or (
+            "Disk quota" in text):
+        return ExportError(f"no space left on the device while writing {final}; free some space and rerun "
+                           "with --resume")
+    return ExportError(f"cannot write {final}: {getattr(e, 'strerror', None) or e}")
 
 
 def _tmp_sibling(final: Path) -> Path:
@@ -64,7 +78,7 @@ def staging(final: str | os.PathLike, *, directory: bool = False) -> Iterator[Pa
         if directory:
             tmp.mkdir()
     except OSError as e:
-        raise ExportError(f"cannot write {final}: {e.strerror or e}") from e
+        raise write_failure(final, e) from e
     try:
         yield tmp
         if not (tmp.exists() or tmp.is_symlink()):
@@ -72,7 +86,7 @@ def staging(final: str | os.PathLike, *, directory: bool = False) -> Iterator[Pa
         _replace(tmp, final)
     except OSError as e:
         _remove(tmp)
-        raise ExportError(f"cannot write {final}: {e.strerror or e}") from e
+        raise write_failure(final, e) from e
     except BaseException:
         _remove(tmp)
         raise

@@ -100,6 +100,25 @@ class FrameSource:
         """working / original width."""
         return self.size[0] / self.original_size[0]
 
+    def fingerprint(self) -> dict:
+        """What identifies this input for ``--resume``: the kind, the number of frames, the
+        input size and a digest of every frame's name, timestamp and file size (of the video
+        file for a video). Reads no pixels."""
+        import hashlib
+        import json
+
+        def size(p: Optional[Path]) -> int:
+            try:
+                return int(p.stat().st_size) if p is not None else -1
+            except OSError:
+                return -1
+
+        items = [[fr.name, round(float(fr.timestamp), 6), size(fr.path), fr.video_index] for fr in self.frames]
+        extra = size(self.root) if self.kind == "video" else None
+        blob = json.dumps([self.kind, list(self.original_size), extra, items]).encode()
+        return {"kind": self.kind, "num_frames": len(self.frames), "size": list(self.original_size),
+                "digest": hashlib.sha1(blob).hexdigest()}
+
     def load(self, frame: Frame | int) -> np.ndarray:
         """Float32 RGB [H, W, 3] in [0, 1] at the working resolution ``size``."""
         fr = self.frames[frame] if isinstance(frame, (int, np.integer)) else frame

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from ..camera import Camera
-from ..errors import ExportError, InputError
+from ..errors import InputError
 from ..types import Gaussians, SubmapResult
 
 logger = logging.getLogger(__name__)
@@ -51,7 +51,10 @@ def submap_folder(out_dir: str | Path, index: int) -> Path:
 
 def save_submap(result: SubmapResult, folder: str | Path) -> Path:
     """Write ``result`` to ``folder`` atomically (replacing an existing one). Returns the folder."""
+    from safetensors import SafetensorError
     from safetensors.torch import save_file
+
+    from ..io.atomic import write_failure
 
     folder = Path(folder)
     tmp = folder.parent / f".{folder.name}.tmp-{uuid.uuid4().hex[:8]}"
@@ -86,9 +89,9 @@ def save_submap(result: SubmapResult, folder: str | Path) -> Path:
         os.rename(tmp, folder)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
-    except OSError as e:
+    except (OSError, SafetensorError) as e:  # safetensors reports a full disk as a SafetensorError
         shutil.rmtree(tmp, ignore_errors=True)
-        raise ExportError(f"cannot write submap state to {folder}: {e.strerror or e}") from e
+        raise write_failure(folder, e) from e
     logger.debug("saved submap %d to %s", result.index, folder)
     return folder
 
