@@ -338,3 +338,143 @@ def test_cli_maps_raw_enospc_and_enotdir_to_one_line(tmp_path, capsys, monkeypat
         monkeypatch.setattr(pipeline, "reconstruct", boom)
         code, _, err = _run(["reconstruct", src, tmp_path / "out", "--device", "cpu", "-q"], capsys)
         _one_line_error(code, err, expect)
+
+
+# ---- --resume checks the saved run against the new request --------------------------------------
+def _saved_run(tmp_path, frames=3, extra=()):
+    """A run folder as a run interrupted after its keyframes leaves it, made by the CLI's own
+    settings resolution (``reconstruct IN OUT --device cpu`` + ``extra``)."""
+    from colmap_vggtgs import runfolder
+    from colmap_vggtgs.cli.main import _settings_from_args, _setup_console_logging, build_parser
+    from colmap_vggtgs.config import settings_for_device
+    from colmap_vggtgs.io import read_frames
+
+    _setup_console_logging(False)  # onto this test's streams (an earlier main() bound the handlers to its own)
+
+    src = _frames(tmp_path / "in", frames)
+    out = tmp_path / "out"
+    args = build_parser().parse_args(["reconstruct", str(src), str(out), "--device", "cpu", *extra])
+    settings, user_keys = _settings_from_args(args)
+    settings = settings_for_device(settings, "cpu", user_keys)
+    source = read_frames(src, settings.input)
+    with runfolder.open_run(out, src, overwrite=False, resume=False, fingerprint=source.fingerprint(),
+                            settings_dict=settings.to_dict()):
+        runfolder.write_config(out, settings.to_yaml())
+        runfolder.write_keyframes(out, len(source.frames), [0, frames - 1], [[0, frames - 1]])
+    return src, out, settings, source
+
+
+def test_resume_refuses_changed_settings_of_the_saved_submaps(tmp_path, capsys):
+    src, out, _, _ = _saved_run(tmp_path)
+    before = _content(out)
+    code, _, err = _run(["reconstruct", src, out, "--resume", "--device", "cpu", "-q", "--max-size", "160"], capsys)
+    line = _one_line_error(code, err, "other settings")
+    assert "input.max_size 320 -> 160" in line and "--overwrite" in line
+    code, _, err = _run(["reconstruct", src, out, "--resume", "--device", "cpu", "-q", "--set", "ba.iterations=7"],
+                        capsys)
+    assert "ba.iterations 160 -> 7" in _one_line_error(code, err, "other settings")
+    assert _content(out) == before, "a refused resume must not touch the run"
+
+
+def test_resume_refuses_a_changed_input(tmp_path, capsys):
+    src, out, _, _ = _saved_run(tmp_path)
+    _png(src / "003.png", seed=9)  # a frame added since
+    code, _, err = _run(["reconstruct", src, out, "--resume", "--device", "cpu", "-q"], capsys)
+    assert "3 frames then, 4 now" in _one_line_error(code, err, "not the one the run")
+    (src / "003.png").unlink()
+    _png(src / "001.png", w=96, h=72, seed=5, value=7)  # same names, another file
+    code, _, err = _run(["reconstruct", src, out, "--resume", "--device", "cpu", "-q"], capsys)
+    assert "other files" in _one_line_error(code, err, "not the one the run")
+
+
+def test_resume_recomputes_the_later_stages_with_changed_settings(tmp_path, caplog):
+    import logging
+
+    from colmap_vggtgs import runfolder
+
+    src, out, settings, source = _saved_run(tmp_path)
+    changed = settings.merged({"tracking": {"iterations": 5}, "ba": {"processes": 3}})
+    from colmap_vggtgs.io import read_frames
+
+    moved = tmp_path / "moved"
+    before = source.fingerprint()
+    src.rename(moved)  # the same frames at another path are the same input
+    fingerprint = read_frames(moved, settings.input).fingerprint()
+    assert fingerprint == before
+    with caplog.at_level(logging.INFO, logger="colmap_vggtgs"):
+        with runfolder.open_run(out, moved, overwrite=False, resume=True, fingerprint=fingerprint,
+                                settings_dict=changed.to_dict()) as state:
+            assert state["input_fingerprint"] == fingerprint
+    text = caplog.text
+    assert "recomputed with the changed settings: tracking.iterations 30 -> 5" in text
+    assert "ba.processes" not in text  # where the BA runs does not change its result
+
+
+def test_resume_removes_what_interrupted_writers_left(tmp_path):
+    from colmap_vggtgs import runfolder
+
+    src, out, settings, source = _saved_run(tmp_path)
+    stale = [out / ".tmp-undistorted-1a2b3c4d", out / ".tmp-gaussians.ply-5e6f7a8b", out / "sparse" / ".tmp-0-9c0d1e2f",
+             out / "submaps" / ".001.tmp-0a1b2c3d", out / "submaps" / ".000.old-4e5f6a7b", out / ".staging"]
+    for p in stale:
+        (p / "inner").mkdir(parents=True) if "ply" not in p.name else p.write_bytes(b"half")
+    (out / "submaps" / "000").mkdir()  # a finished submap stays
+    with runfolder.open_run(out, src, overwrite=False, resume=True, fingerprint=source.fingerprint(),
+                            settings_dict=settings.to_dict()):
+        pass
+    assert not [p for p in stale if p.exists()]
+    assert (out / "submaps" / "000").is_dir() and (out / "sparse").is_dir()
+
+
+def test_an_interrupted_overwrite_is_settled_by_the_next_run(tmp_path):
+    """SIGKILL during an --overwrite run: the previous run comes back while the new one had no
+    submap; once the new one has a submap, the previous is deleted."""
+    from colmap_vggtgs import runfolder
+
+    src = _frames(tmp_path / "in", 3)
+    for saved_submap in (False, True):
+        out = tmp_path / f"out{int(saved_submap)}"
+        before = _finished_run(out)
+        aside = runfolder._put_aside(out)  # what a killed --overwrite run leaves
+        (out / "run.json").write_text("{}")
+        if saved_submap:
+            (out / "submaps" / "000").mkdir(parents=True)
+        with pytest.raises(Exception, match="already holds a colmap-vggtgs run"):
+            with runfolder.open_run(out, src, overwrite=False, resume=False):
+                pass
+        assert not aside.exists()
+        if saved_submap:
+            assert (out / "submaps" / "000").is_dir() and not (out / "COMPLETE").exists()
+        else:
+            assert _content(out) == before
+
+
+# ---- signals --------------------------------------------------------------------------------
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_sigterm_and_sigint_end_with_the_resume_line(sig, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from colmap_vggtgs.synthetic import make_sequence
+
+    images = make_sequence(num_frames=12, width=96, height=72, trajectory="orbit", seed=3).write(tmp_path / "images")
+    out = tmp_path / "out"
+    p = subprocess.Popen([sys.executable, "-m", "colmap_vggtgs.cli.main", "reconstruct", str(images), str(out),
+                          "--device", "cpu", "-q", "--frontend", "colmap"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, start_new_session=True)
+    t0 = time.time()
+    while time.time() - t0 < 300 and p.poll() is None:
+        state = json.loads((out / "run.json").read_text()) if (out / "run.json").is_file() else {}
+        if state.get("stage") == "submaps":
+            break
+        time.sleep(0.05)
+    assert p.poll() is None, "the run ended before it could be signalled"
+    p.send_signal(getattr(signal, sig))
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == (143 if sig == "SIGTERM" else 130), err[-2000:]
+    lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith("warning: ")]
+    assert len(lines) == 1 and "rerun with --resume" in lines[0], lines
+    assert "stack trace" not in err and "***" not in err
+    assert not (out / "COMPLETE").exists() and not list(out.glob(".tmp-*"))
