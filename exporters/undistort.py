@@ -16,11 +16,23 @@ Two ways to write it, with the same files as the result:
   and only one image (COLMAP writes the whole undistorted reconstruction whatever images it is
   asked for; one image takes a fraction of the time of all: docs/benchmarks.md), and its
   model replaces the first pass's.
+
+Image names: the original 3DGS reader opens ``images/<basename of the name>`` and keys each
+image by its basename up to the first dot, so names in sub-folders (``rgb/x.jpg``) are not
+found and dotted names (TUM's ``1341847981.726650.jpg``) collide. When the model's names are
+not flat and unique up to their first dot, the undistorted images are renamed (dots and
+slashes of the stem become ``_``; an index prefix where that still collides), in the model
+and on disk, and ``undistorted/image_names.json`` maps each name of ``OUT/sparse/0`` to its
+undistorted name (:func:`trainer_names`).
+
+Before COLMAP reads ``OUT/images``, every image's stored size is checked against its camera
+(COLMAP aborts the process on a mismatch).
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
 import shutil
@@ -28,8 +40,8 @@ import sys
 import threading
 import time
 from concurrent.futures import Future
-from pathlib import Path
-from typing import Optional
+from pathlib import Path, PurePosixPath
+from typing import Iterable, Optional
 
 from colmap_vggtgs.errors import ExportError
 from colmap_vggtgs.io.atomic import staging
@@ -37,6 +49,85 @@ from colmap_vggtgs.io.atomic import staging
 log = logging.getLogger(__name__)
 
 UNDISTORT_NICE = 10  # niceness added to the background undistortion (0 normal, 19 lowest): see _lower_priority
+NAMES_FILE = "image_names.json"  # OUT/undistorted/: model name -> undistorted name, when they differ
+
+
+def trainer_key(name: str) -> str:
+    """What the original 3DGS reader keys an image by: its basename up to the first dot."""
+    return PurePosixPath(name).name.split(".")[0]
+
+
+def trainer_names(names: Iterable[str]) -> dict[str, str]:
+    """Undistorted image names for the model's ``names``: each name itself when every name is
+    flat (no folder) and unique up to its first dot (:func:`trainer_key`); otherwise every name
+    with the dots and slashes of its stem made ``_`` (``rgb/1341847981.726650.jpg`` ->
+    ``rgb_1341847981_726650.jpg``), with a ``NNNNNN_`` prefix (its position in sorted order) if
+    that still collides."""
+    names = list(names)
+
+    def fine(mapping: dict[str, str]) -> bool:
+        new = list(mapping.values())
+        keys = [trainer_key(n).lower() for n in new]  # lower: a case-insensitive filesystem
+        return all("/" not in n and trainer_key(n) for n in new) and len(set(keys)) == len(keys)
+
+    same = {n: n for n in names}
+    if fine(same):
+        return same
+    flat = {}
+    for n in names:
+        p = PurePosixPath(n)
+        flat[n] = str(p.with_suffix("")).replace("/", "_").replace(".", "_") + p.suffix
+    if fine(flat):
+        return flat
+    return {n: f"{i:06d}_{flat[n]}" for i, n in enumerate(sorted(names))}
+
+
+def _rename_for_trainers(tmp: Path) -> dict[str, str]:
+    """Rename the undistorted images in ``tmp/images`` and ``tmp/sparse/0`` to
+    :func:`trainer_names`; write the mapping into ``tmp/image_names.json``. Returns the renames."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(tmp / "sparse" / "0"))
+    mapping = trainer_names(im.name for im in rec.images.values())
+    renamed = {a: b for a, b in mapping.items() if a != b}
+    if not renamed:
+        return {}
+    images = tmp / "images"
+    for im in rec.images.values():
+        new = renamed.get(im.name)
+        if new is not None:
+            os.replace(images / im.name, images / new)
+            im.name = new
+    for d in sorted((p for p in images.rglob("*") if p.is_dir()), key=lambda p: -len(p.parts)):
+        with contextlib.suppress(OSError):
+            d.rmdir()  # the emptied sub-folders
+    rec.write_binary(str(tmp / "sparse" / "0"))
+    (tmp / NAMES_FILE).write_text(json.dumps({
+        "why": "the original 3DGS reader opens images/<basename> and keys images by the basename up to "
+               "its first dot: these images are renamed from their names in OUT/sparse/0",
+        "undistorted_from_model": renamed}, indent=1) + "\n")
+    log.info("renamed %d undistorted images for the original 3DGS reader (flat, unique up to the first dot; "
+             "%s)", len(renamed), NAMES_FILE)
+    return renamed
+
+
+def check_image_sizes(rec, image_dir: Path) -> None:
+    """ExportError unless every image of the pycolmap Reconstruction ``rec`` is a file in
+    ``image_dir`` whose stored size (EXIF ignored, as COLMAP reads it) is its camera's:
+    COLMAP's undistorter aborts the process on a mismatch."""
+    from PIL import Image
+
+    for im in rec.images.values():
+        cam = rec.cameras[im.camera_id]
+        path = Path(image_dir) / im.name
+        try:
+            with Image.open(path) as f:
+                size = f.size
+        except OSError as e:
+            raise ExportError(f"cannot undistort {path}: {e}") from e
+        if tuple(size) != (cam.width, cam.height):
+            raise ExportError(f"cannot undistort {path}: it is {size[0]}x{size[1]} but its camera is "
+                              f"{cam.width}x{cam.height}")
 
 
 @contextlib.contextmanager
@@ -88,6 +179,9 @@ def _check_inputs(model_dir: Path, image_dir: Path) -> None:
 def _finish_folder(tmp: Path, final: Path, keep_stereo: bool, num_images: Optional[int] = None,
                    num_points3D: Optional[int] = None) -> None:
     _verify_undistorted(tmp, final, num_images, num_points3D)
+    # (kept with the stereo/ scaffolding, whose configuration names the images as the model does)
+    if not keep_stereo and _rename_for_trainers(tmp):
+        _verify_undistorted(tmp, final, num_images, num_points3D)
     if not keep_stereo:
         shutil.rmtree(tmp / "stereo", ignore_errors=True)
         for p in tmp.glob("run-colmap-*.sh"):
@@ -106,6 +200,9 @@ def write_undistorted(out_dir: str | os.PathLike, *, model_dir: str | os.PathLik
     model_dir = Path(model_dir) if model_dir else out_dir / "sparse" / "0"
     image_dir = Path(image_dir) if image_dir else out_dir / "images"
     _check_inputs(model_dir, image_dir)
+    import pycolmap
+
+    check_image_sizes(pycolmap.Reconstruction(str(model_dir)), image_dir)
     final = out_dir / "undistorted"
     with staging(final, directory=True) as tmp:
         with _quiet_colmap():
@@ -142,6 +239,7 @@ class UndistortedWriter:
         self._image_dir = Path(image_dir) if image_dir else self.out_dir / "images"
         if not self._image_dir.is_dir():
             raise ExportError(f"no image folder {self._image_dir} to undistort")
+        check_image_sizes(frames_model, self._image_dir)
         self._max_image_size = int(max_image_size)
         self._keep_stereo = keep_stereo
         self._first_image = frames_model.images[min(frames_model.reg_image_ids())].name

@@ -129,11 +129,13 @@ class FrameSource:
         return load_image(fr.path, size=self.size)
 
     def load_original(self, frame: Frame | int) -> np.ndarray:
-        """Uint8 RGB [H, W, 3] at the input resolution (EXIF orientation applied)."""
+        """Uint8 RGB [H, W, 3] at the input resolution ``original_size`` (EXIF orientation
+        applied; a frame of another size, ``allow_mixed_sizes``, resized to it as :meth:`load`
+        does), the pixels the exported camera describes."""
         fr = self.frames[frame] if isinstance(frame, (int, np.integer)) else frame
         if self.kind == "video":
             return self._video.read(fr.video_index)
-        return read_image_rgb8(fr.path)
+        return resize_image(read_image_rgb8(fr.path), self.original_size)
 
     def iter_images(self, frames: Optional[Sequence[Frame]] = None) -> Iterator[tuple[Frame, np.ndarray]]:
         """Lazily yield ``(frame, image)`` for ``frames`` (default: all), in order."""
