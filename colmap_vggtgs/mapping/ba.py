@@ -8,6 +8,16 @@ One window prior in, one :class:`~colmap_vggtgs.types.SubmapResult` out:
    per-frame affine exposure ``I' = exp(a) I + b`` applied to the observed image, and the
    shared camera (log focal, additive principal point, bounded ``k_j = s_k tanh(rho)``,
    ``p_j = s_p tanh(rho)``), each with its own learning rate;
+
+   The exposures leave one affine gauge free (a map ``c' = g c + h`` renders as well with every
+   frame's exposure moved to match), so they are anchored: ``a`` and ``b`` have zero mean over the
+   window (the window's mean exposure is the identity), and the map reproduces the photos as they
+   are on average. Unanchored, all exposures drifted dark together on real footage (gains
+   0.57-0.66, offsets down to -0.25: a dark target is a cheap fit of the pixels the Gaussians
+   cover only partly, over the black background) and the map followed them, exported at half
+   the photos' brightness with few opaque Gaussians (issue 33). Holding one frame at
+   ``a = b = 0`` (``ba.exposure_stabilized``) did not hold the others: they drifted together
+   and that frame's photo was fitted worst (TUM fr3 office, ``examples/colour_fidelity.py``).
 3. objective ``L_rgb + lambda_depth L_depth + lambda_iso L_iso`` (:mod:`.losses`);
 4. periodic clone / split / prune (:mod:`.densify`);
 5. after the last iteration: the expected depth of every frame and, per Gaussian, the number
@@ -211,7 +221,8 @@ class SubmapBA:
         if self.settings.exposure_stabilized:
             z = torch.zeros(1, device=self.device)
             return torch.cat([z, self.exp_a]), torch.cat([z, self.exp_b])
-        return self.exp_a, self.exp_b
+        # the window's mean exposure is the identity (see the module docstring)
+        return self.exp_a - self.exp_a.mean(), self.exp_b - self.exp_b.mean()
 
     def camera(self):
         """The current calibration as a Camera; frozen groups keep the prior's exact values
@@ -433,6 +444,7 @@ class SubmapBA:
         g = self.gaussians().detach().to("cpu")
         g.observations = obs.cpu()
         a, b = self.exposure()
+        exposure = torch.stack([a, b], -1).detach().cpu().numpy().astype(np.float64)
         return SubmapResult(
             index=self.index,
             frame_indices=list(self.prior.frame_indices),
@@ -440,7 +452,7 @@ class SubmapBA:
             cam_from_world=self.cam_from_world().detach().cpu().numpy().astype(np.float64),
             camera=self.camera(),
             gaussians=g,
-            exposure=torch.stack([a, b], -1).detach().cpu().numpy().astype(np.float64),
+            exposure=exposure,
             depth=depth,
             prior_camera=self.prior.camera,
             loss_history=list(self.loss_history),
