@@ -35,7 +35,7 @@ from typing import Optional
 import numpy as np
 
 from ..camera import CALIB_NAMES, Camera
-from ..errors import EvaluationError
+from ..errors import EvaluationError, InputError
 from ..exporters.colmap_model import colmap_camera_to_ours, read_colmap_model
 from ..geometry import rotation_angle_deg, rotation_between
 from ..io.atomic import atomic_write_json
@@ -161,19 +161,26 @@ def load_gt_poses(gt: str | os.PathLike, name_timestamps: dict[str, float], max_
     if not gt.exists():
         raise EvaluationError(f"ground truth {gt} does not exist")
     if gt.suffix.lower() == ".json":
-        d = json.loads(gt.read_text())
         out = {}
-        for name, c in d.get("cameras", {}).items():
-            R_wc = np.asarray(c["R_world_from_cam"], dtype=np.float64)
-            C = np.asarray(c["center_world"], dtype=np.float64)
-            T = np.eye(4)
-            T[:3, :3] = R_wc.T
-            T[:3, 3] = -R_wc.T @ C
-            out[name] = T
+        try:
+            d = json.loads(gt.read_text(encoding="utf-8"))
+            for name, c in d.get("cameras", {}).items():
+                R_wc = np.asarray(c["R_world_from_cam"], dtype=np.float64).reshape(3, 3)
+                C = np.asarray(c["center_world"], dtype=np.float64).reshape(3)
+                T = np.eye(4)
+                T[:3, :3] = R_wc.T
+                T[:3, 3] = -R_wc.T @ C
+                out[name] = T
+        except (OSError, ValueError, TypeError, KeyError, AttributeError) as e:  # UnicodeDecodeError: ValueError
+            raise EvaluationError(f"ground truth {gt} is not a readable camera file ({type(e).__name__}: {e}); "
+                                  'expected {"cameras": {name: {"R_world_from_cam", "center_world"}}}') from e
         by_base = {Path(k).name: v for k, v in out.items()}
         return {n: out.get(n, by_base.get(Path(n).name)) for n in name_timestamps
                 if n in out or Path(n).name in by_base}
-    t, world_from_cam = read_tum(gt)
+    try:
+        t, world_from_cam = read_tum(gt)
+    except InputError as e:
+        raise EvaluationError(f"ground truth: {e}") from e
     if association == "index":
         return {n: np.linalg.inv(world_from_cam[k]) for k, n in enumerate(name_timestamps) if k < len(t)}
     if association != "stamp":
@@ -195,9 +202,19 @@ def load_gt_calibration(path: str | os.PathLike) -> Camera:
     "height"}}`` and optional ``distortion`` (OpenCV order k1 k2 p1 p2 k3)."""
     path = Path(path)
     try:
-        d = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
+        d = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:  # UnicodeDecodeError is a ValueError
         raise EvaluationError(f"cannot read calibration {path}: {e}") from e
+    try:
+        return _camera_from_json(d, path)
+    except (ValueError, TypeError, KeyError, IndexError, AttributeError, StopIteration) as e:
+        raise EvaluationError(f"calibration {path} is not a valid calibration ({type(e).__name__}: {e}); expected "
+                              '{"model", "width", "height", "params": [numbers], "convention"}') from e
+
+
+def _camera_from_json(d, path: Path) -> Camera:
+    if not isinstance(d, dict):
+        raise EvaluationError(f"calibration {path} must hold a JSON object")
     if "exported" in d:
         d = d["exported"]
     if "fx" in d:
@@ -333,12 +350,23 @@ def compare_with_colmap(out_dir: str | os.PathLike, images_dir: str | os.PathLik
     model_dir = out_dir / "sparse" / "0"
     if not model_dir.is_dir():
         raise EvaluationError(f"{out_dir} holds no COLMAP model (sparse/0): run reconstruct first")
-    ours_rec = read_colmap_model(model_dir)
-    ours_poses, ours_cam_ids = _model_poses(ours_rec)
+    try:
+        ours_rec = read_colmap_model(model_dir)
+        ours_poses, ours_cam_ids = _model_poses(ours_rec)
+        if ours_poses:
+            ours_cam = _shared_camera(ours_rec, ours_cam_ids)
+        names = sorted(img.name for img in ours_rec.images.values())
+    except (RuntimeError, ValueError, IndexError, KeyError, OSError, EOFError) as e:  # pycolmap: any of these
+        raise EvaluationError(f"cannot read the COLMAP model in {model_dir} ({type(e).__name__}: {e}); is it "
+                              "damaged? reconstruct --resume writes it again") from e
     if not ours_poses:
         raise EvaluationError(f"the model in {model_dir} has no registered images")
-    ours_cam = _shared_camera(ours_rec, ours_cam_ids)
-    names = sorted(img.name for img in ours_rec.images.values())
+    # the ground truth is checked before the minutes of SfM
+    ref_cam = load_gt_calibration(gt_calib) if gt_calib is not None else None
+    gt_poses = None
+    if gt is not None:
+        gt_poses = load_gt_poses(gt, _name_timestamps(out_dir, ours_rec), association=gt_timestamps)
+        _check_gt_poses(gt_poses, gt, len(names), gt_timestamps)
 
     if images_dir is None:
         images_dir = out_dir / "images"
@@ -382,15 +410,14 @@ def compare_with_colmap(out_dir: str | os.PathLike, images_dir: str | os.PathLik
         result["calibration_ours_vs_colmap"] = calibration_errors(ours_cam, col_cam)
         result["poses_colmap_onto_ours"] = pose_agreement(col_poses, ours_poses)
 
-    if gt_calib is not None:
-        ref = load_gt_calibration(gt_calib)
+    if ref_cam is not None:
+        ref = ref_cam
         if (ref.width, ref.height) != (ours_cam.width, ours_cam.height):
             ref = ref.scaled(ours_cam.width, ours_cam.height)
         result["gt_camera"] = ref.to_dict()
         result["calibration_vs_gt"] = {"ours": calibration_errors(ours_cam, ref),
                                        "colmap": calibration_errors(col_cam, ref) if col_cam else None}
-    if gt is not None:
-        gt_poses = load_gt_poses(gt, _name_timestamps(out_dir, ours_rec), association=gt_timestamps)
+    if gt_poses is not None:
         result["poses_vs_gt"] = {"num_gt": len(gt_poses), "ours": pose_agreement(ours_poses, gt_poses),
                                  "colmap": pose_agreement(col_poses, gt_poses)}
     result["table"] = format_comparison(result)
@@ -400,6 +427,20 @@ def compare_with_colmap(out_dir: str | os.PathLike, images_dir: str | os.PathLik
     if not keep_work:
         shutil.rmtree(out_dir / "compare_colmap", ignore_errors=True)
     return result
+
+
+def _check_gt_poses(gt_poses: dict[str, np.ndarray], gt, num_images: int, association: str) -> None:
+    """EvaluationError unless at least 3 images have a ground-truth pose whose centres are not
+    all the same point (what ``evaluate`` needs of the same file)."""
+    if len(gt_poses) < 3:
+        how = ("by timestamp within %g ms" % (TUM_MAX_DT * 1000)) if association == "stamp" else "by index"
+        raise EvaluationError(f"only {len(gt_poses)} of the {num_images} images have a ground-truth pose in {gt} "
+                              f"(associated {how}); an alignment needs 3: check the file, or pass "
+                              "--gt-timestamps index for frames timestamped by their index")
+    centres, _ = _centres_and_rotations(np.stack(list(gt_poses.values())))
+    if np.ptp(centres, axis=0).max() <= 1e-9:
+        raise EvaluationError(f"the ground-truth positions in {gt} matched to the run are all the same point: "
+                              "no alignment is defined; check the file")
 
 
 # ---------------------------------------------------------------------------

@@ -65,6 +65,7 @@ def evaluate(out_dir, gt_path, gt_calib=None, gt_timestamps: str = "stamp", delt
     est_t, est_T = _read_traj(traj, "estimate")
 
     m = evaluate_trajectory(est_t, est_T, gt_t, gt_T, alignment=align, delta=delta, max_dt=max_dt)
+    _check_alignment(m.gt_extent_m, m.scale, gt_path)
     metrics: dict = {"run": str(out_dir), "gt": str(gt_path), "gt_timestamps": gt_timestamps,
                      "num_frames_estimated": int(len(est_t)), "num_frames_gt": int(len(gt_t)), **m.to_dict()}
 
@@ -80,8 +81,11 @@ def evaluate(out_dir, gt_path, gt_calib=None, gt_timestamps: str = "stamp", delt
             logger.warning("keyframe ATE skipped: %s", e)
 
     if gt_calib is not None:
-        ref = gt_calib if isinstance(gt_calib, Camera) else read_calibration_json(gt_calib)
-        est_cam, where = read_estimated_camera(out_dir)
+        ref = gt_calib if isinstance(gt_calib, Camera) else _read_gt_calibration(Path(gt_calib))
+        try:
+            est_cam, where = read_estimated_camera(out_dir)
+        except (ValueError, TypeError, KeyError, IndexError, RuntimeError, OSError) as e:
+            raise EvaluationError(f"cannot read the estimated camera of {out_dir} ({e}): is its model damaged?") from e
         ce = calibration_errors(ref, est_cam)
         metrics.update(ce.to_dict())
         metrics["calib_estimate_source"] = where
@@ -94,6 +98,28 @@ def evaluate(out_dir, gt_path, gt_calib=None, gt_timestamps: str = "stamp", delt
         atomic_write_json(out_dir / "metrics.json", {k: v for k, v in metrics.items() if k != "table"})
         logger.info("metrics written to %s", out_dir / "metrics.json")
     return metrics
+
+
+def _read_gt_calibration(path: Path) -> Camera:
+    """The reference camera of ``--gt-calib``: EvaluationError for a file that is not one
+    (not UTF-8 JSON, parameters that are not numbers)."""
+    try:
+        return read_calibration_json(path)
+    except (ValueError, TypeError, KeyError, IndexError, OSError) as e:  # UnicodeDecodeError is a ValueError
+        raise EvaluationError(f"calibration file {path} is not a valid calibration "
+                              f"({type(e).__name__}: {e}); expected JSON "
+                              '{"model", "width", "height", "params": [numbers], "convention"}') from e
+
+
+def _check_alignment(gt_extent: float, scale: float, gt_path) -> None:
+    """EvaluationError when the matched ground truth cannot fix an alignment: its positions all
+    equal (no scale, no rotation: any estimate would score 0), or a scale that is no number."""
+    if not np.isfinite(gt_extent) or gt_extent <= 1e-9:
+        raise EvaluationError(f"the ground-truth positions in {gt_path} matched to the run are all the same "
+                              "point: no alignment (and no ATE) is defined; check the file")
+    if not np.isfinite(scale) or scale <= 0:
+        raise EvaluationError(f"the alignment onto {gt_path} is degenerate (scale {scale}): the estimated "
+                              "positions are all the same point")
 
 
 def format_table(m: dict) -> str:

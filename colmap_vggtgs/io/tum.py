@@ -38,6 +38,17 @@ def rotmat_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
     return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
 
 
+def _read_text(path: Path) -> str:
+    """The UTF-8 text of ``path``; InputError for a file that is not text or cannot be read."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise InputError(f"{path} is not a text file (no UTF-8 at byte {e.start}); "
+                         "expected lines 'timestamp ...'") from None
+    except OSError as e:
+        raise InputError(f"cannot read {path}: {e.strerror}") from e
+
+
 def read_tum(path) -> tuple[np.ndarray, np.ndarray]:
     """Read a TUM trajectory.
 
@@ -50,7 +61,7 @@ def read_tum(path) -> tuple[np.ndarray, np.ndarray]:
     if not path.is_file():
         raise InputError(f"trajectory file {path} does not exist")
     rows = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(_read_text(path).splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -94,7 +105,7 @@ def read_rgb_txt(path) -> list[tuple[float, str]]:
     if not path.is_file():
         raise InputError(f"{path} does not exist")
     out = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(_read_text(path).splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
