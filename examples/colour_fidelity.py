@@ -12,7 +12,9 @@ two comparisons, each as mean RGB (0..255) of the exported colours against the p
   it lands on (occlusion is ignored: a fair average over a convex room, not per pixel);
 * ``rendered``: ``gaussians.ply`` rendered (this package's CPU rasterizer, black background)
   into that image with its camera, against the photo, over the pixels the Gaussians cover
-  (alpha >= 0.5 and >= 0.95): what a viewer of the PLY shows.
+  (alpha >= 0.5 and >= 0.95): what a viewer of the PLY shows (``ratio``), and the rendered
+  colour divided by alpha, the Gaussians' own colour without the black behind partly covered
+  pixels (``ratio_over_alpha``).
 
 A ratio near 1 means the colours match the photos' brightness. Gaussians that are not fully
 opaque blend: their DC colours lie above the rendered colour they make together, so the
@@ -121,9 +123,11 @@ def rendered_fidelity(out: Path, image_name: str | None = None) -> dict:
     res = {"image": im.name}
     for lo in (0.5, 0.95):
         m = alpha >= lo
+        own = (rgb[m] / alpha[m][:, None]).mean(0)  # the Gaussians' colour, without the black behind them
         res[f"alpha>={lo}"] = {"pixels": int(m.sum()), "colour": rgb[m].mean(0).round(1).tolist(),
                                "observed": photo[m].mean(0).round(1).tolist(),
-                               "ratio": (rgb[m].mean(0) / np.maximum(photo[m].mean(0), 1e-9)).round(3).tolist()}
+                               "ratio": (rgb[m].mean(0) / np.maximum(photo[m].mean(0), 1e-9)).round(3).tolist(),
+                               "ratio_over_alpha": (own / np.maximum(photo[m].mean(0), 1e-9)).round(3).tolist()}
     return res
 
 

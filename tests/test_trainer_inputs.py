@@ -158,3 +158,34 @@ def test_the_3dgs_reader_finds_every_undistorted_image(tmp_path):
     for im in src.images.values():
         np.testing.assert_allclose(by_name[mapping[im.name]].cam_from_world().matrix(),
                                    im.cam_from_world().matrix(), atol=1e-12)
+
+
+@pytest.mark.parametrize("fitted_degree", [0, 1, 3])
+def test_gaussians_ply_carries_what_gsplat_exports_and_3dgs_loads(fitted_degree, tmp_path):
+    """Our PLY against gsplat's own exporter (``gsplat.export_splats``, given the raw parameters
+    as its trainer does: log scales, opacity logits, wxyz quaternions, SH): every property gsplat
+    writes is there with the same values; the SH rest is degree 3 (what the original 3DGS
+    ``load_ply`` asserts at its default), zeros above the fitted degree."""
+    import torch
+    from plyfile import PlyData
+
+    from colmap_vggtgs.exporters.ply import write_gaussians_ply
+    from colmap_vggtgs.types import Gaussians
+
+    gsplat = pytest.importorskip("gsplat")
+    n, K = 50, (fitted_degree + 1) ** 2 - 1
+    gen = torch.Generator().manual_seed(0)
+    q = torch.randn(n, 4, generator=gen)
+    g = Gaussians(torch.randn(n, 3, generator=gen), q / q.norm(dim=1, keepdim=True), torch.randn(n, 3, generator=gen),
+                  torch.randn(n, generator=gen), torch.randn(n, 3, generator=gen), torch.randn(n, K, 3, generator=gen))
+    ours = PlyData.read(str(write_gaussians_ply(tmp_path / "ours.ply", g)))["vertex"].data
+    rest = torch.zeros(n, 15, 3)
+    rest[:, :K] = g.sh_rest
+    gsplat.export_splats(g.means, g.log_scales, g.quats, g.opacity_logits, g.sh_dc[:, None], rest,
+                         format="ply", save_to=str(tmp_path / "gsplat.ply"))
+    theirs = PlyData.read(str(tmp_path / "gsplat.ply"))["vertex"].data
+    assert set(theirs.dtype.names) <= set(ours.dtype.names)
+    assert set(ours.dtype.names) - set(theirs.dtype.names) == {"nx", "ny", "nz"}  # 3DGS's zero normals
+    for k in theirs.dtype.names:
+        np.testing.assert_allclose(ours[k], theirs[k], rtol=1e-6, atol=1e-7, err_msg=k)
+    assert len([k for k in ours.dtype.names if k.startswith("f_rest_")]) == 45
