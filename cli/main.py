@@ -143,8 +143,8 @@ def _yaml_keys(path) -> set:
     import yaml
 
     try:
-        data = yaml.safe_load(open(path)) or {}
-    except (OSError, yaml.YAMLError):
+        data = yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}
+    except (OSError, UnicodeDecodeError, yaml.YAMLError):
         return set()  # Settings.from_yaml has already reported a broken file
     return {(sec, k) for sec, v in data.items() if isinstance(v, dict) for k in v} if isinstance(data, dict) else set()
 

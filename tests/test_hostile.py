@@ -128,6 +128,23 @@ def _bad_rgb_txt(t):
     return seq, []
 
 
+def _rgb_txt_not_utf8(t):
+    seq = t / "seq"
+    _frames(seq / "rgb", 3)
+    (seq / "rgb.txt").write_bytes(b"\xff\xfe 1.0 rgb/000.png\n")
+    return seq, []
+
+
+def _config_not_utf8(t):
+    (t / "c.yaml").write_bytes(b"\xff\xfe ba: {iterations: 3}")
+    return _frames(t / "in", 3), ["--config", t / "c.yaml"]
+
+
+def _config_not_a_mapping(t):
+    (t / "c.yaml").write_text("- 1\n- 2\n")
+    return _frames(t / "in", 3), ["--config", t / "c.yaml"]
+
+
 def _stride_too_large(t):
     return _frames(t / "in", 4), ["--stride", "10"]
 
@@ -168,6 +185,9 @@ BAD_INPUTS = {
     "truncated video": (_truncated_video, "video"),
     "mixed sizes": (_mixed_sizes, "different sizes"),
     "bad rgb.txt": (_bad_rgb_txt, "rgb.txt"),
+    "rgb.txt not UTF-8": (_rgb_txt_not_utf8, "not a text file"),
+    "--config not UTF-8": (_config_not_utf8, "not a text file"),
+    "--config not a mapping": (_config_not_a_mapping, "mapping"),
     "too large --stride": (_stride_too_large, "at least 2"),
     "--device cuda without CUDA": (_cuda_without_cuda, "cuda"),
     "missing VGGT weights file": (_missing_weights, "weights"),
@@ -236,6 +256,12 @@ def test_overwrite_keeps_the_finished_run_when_the_new_input_fails(case, tmp_pat
     (["--seed", "-1"], "seed"),
     (["--seed", "99999999999"], "seed"),
     (["--max-size", "-1"], "max_size"),
+    (["--max-frames", "-1"], "max_frames"),
+    (["--stride", "0"], "stride"),
+    (["--video-fps", "nan"], "finite"),
+    (["--video-fps", "inf"], "finite"),
+    (["--set", "ba=5"], "section"),
+    (["--set", "ba.iterations"], "section.key=value"),
 ])
 def test_bad_numeric_settings_are_one_line(setting, expect, tmp_path, capsys):
     src = _frames(tmp_path / "in", 3)

@@ -223,7 +223,10 @@ def read_frames(input_path, settings: Optional[InputSettings] = None) -> FrameSo
 # Image folders and TUM sequences
 # ---------------------------------------------------------------------------
 def _read_folder(folder: Path, settings: InputSettings) -> FrameSource:
-    entries = sorted(folder.iterdir(), key=lambda p: natural_key(p.name))
+    try:
+        entries = sorted(folder.iterdir(), key=lambda p: natural_key(p.name))
+    except OSError as e:
+        raise InputError(f"cannot read the input folder {folder}: {e.strerror}") from e
     files = [p for p in entries if p.is_file() and not p.name.startswith(".")]
     images = [p for p in files if is_image_file(p)]
     others = [p for p in files if not is_image_file(p)]
