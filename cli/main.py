@@ -188,7 +188,10 @@ def _handle_sigterm() -> None:
     glog's failure handler for SIGTERM, which prints a native stack trace and kills the process."""
     import pycolmap  # noqa: F401  (its import is what replaces the handler)
 
-    signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # main() called from a thread other than the main one: signals are not ours
+        pass
 
 
 def _cmd_reconstruct(args) -> int:
@@ -235,6 +238,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         parser.print_help()
         return 2
     _setup_console_logging(getattr(args, "verbose", False))
+    previous = signal.getsignal(signal.SIGTERM)
     try:
         return {"reconstruct": _cmd_reconstruct, "evaluate": _cmd_evaluate, "compare": _cmd_compare}[args.command](args)
     except ColmapVggtgsError as e:
@@ -263,6 +267,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             print(f"error: {e.strerror}: {e.filename}", file=sys.stderr)
             return 2
         raise
+    finally:
+        if signal.getsignal(signal.SIGTERM) is not previous:  # a library caller's handler comes back
+            try:
+                signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+            except ValueError:
+                pass
 
 
 def _one_line(msg: str) -> str:
