@@ -221,8 +221,7 @@ class SubmapBA:
         if self.settings.exposure_stabilized:
             z = torch.zeros(1, device=self.device)
             return torch.cat([z, self.exp_a]), torch.cat([z, self.exp_b])
-        # the window's mean exposure is the identity (see the module docstring)
-        return self.exp_a - self.exp_a.mean(), self.exp_b - self.exp_b.mean()
+        return self.exp_a, self.exp_b  # zero mean over the window: _anchor_exposure
 
     def camera(self):
         """The current calibration as a Camera; frozen groups keep the prior's exact values
@@ -310,6 +309,7 @@ class SubmapBA:
             self.stats.accumulate(out.means2d.grad, out.radii, self.W, self.H)
         before = self._anchor_state()
         self.optimizer.step()
+        self._anchor_exposure()
         self._follow_anchors(before)
         if s.densify_every > 0 and s.densify_from <= it <= s.densify_until and it % s.densify_every == 0:
             if not self._params_finite():  # densification must not copy a non-finite Gaussian
@@ -326,6 +326,19 @@ class SubmapBA:
                                         "(check the prior depth and the prune_opacity setting)")
         self._record(terms)
         return terms
+
+    @torch.no_grad()
+    def _anchor_exposure(self) -> None:
+        """Take the mean off the exposures after each step (the window's mean exposure is the
+        identity: see the module docstring). On the values after the step, not on the gradient:
+        AdamW normalises each frame's step, so a gradient with its common part removed turns the
+        frames' small differences into full-size steps (relative exposures 3-6x noisier on a
+        synthetic window without exposure changes, and a failed window's frames tracked worse),
+        while the free steps with their common part removed after change nothing but the gauge."""
+        if self.settings.exposure_stabilized or not self.settings.optimize_exposure or self.exp_a.numel() == 0:
+            return
+        self.exp_a.sub_(self.exp_a.mean())
+        self.exp_b.sub_(self.exp_b.mean())
 
     def check_final_state(self) -> None:
         """After the last iteration: undo a last step that left a non-finite parameter."""
