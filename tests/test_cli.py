@@ -99,7 +99,9 @@ def test_mixed_resolutions(tmp_path, capsys):
 def test_static_frames_give_fewer_than_two_keyframes(tmp_path, capsys):
     for i in range(4):
         _write_png(tmp_path / "in" / f"{i}.png", 96, 72, seed=0)  # identical frames: no motion
-    code, _, err = _run(["reconstruct", tmp_path / "in", tmp_path / "out", "--device", "cpu"], capsys)
+    # as a video: the keyframe rule refuses them (as photos the SfM does: tests/test_hostile.py)
+    code, _, err = _run(["reconstruct", tmp_path / "in", tmp_path / "out", "--device", "cpu",
+                         "--input-kind", "video"], capsys)
     _assert_clean_failure(code, err, tmp_path / "out", expect="keyframe")
 
 
@@ -132,6 +134,7 @@ def test_existing_run_is_refused_without_overwrite_or_resume(tmp_path, capsys):
 
 def test_foreign_folder_is_never_overwritten(tmp_path, capsys):
     _write_png(tmp_path / "in" / "a.png")
+    _write_png(tmp_path / "in" / "b.png", seed=1)  # a valid input: the folder is checked after it
     out = tmp_path / "out"
     out.mkdir()
     (out / "thesis.tex").write_text("precious")
@@ -152,8 +155,9 @@ def test_corrupt_weights_file(tmp_path, capsys):
     _write_png(tmp_path / "in" / "b.png", seed=1)
     bad = tmp_path / "model.safetensors"
     bad.write_bytes(b"\x00garbage" * 10)
+    # VGGT makes a video's window priors (a photo set goes through the SfM)
     code, _, err = _run(["reconstruct", tmp_path / "in", tmp_path / "out", "--frontend", "vggt",
-                         "--vggt-weights", bad, "--device", "cpu"], capsys)
+                         "--vggt-weights", bad, "--device", "cpu", "--input-kind", "video"], capsys)
     _assert_clean_failure(code, err, tmp_path / "out", expect="weights")
 
 

@@ -100,6 +100,25 @@ class FrameSource:
         """working / original width."""
         return self.size[0] / self.original_size[0]
 
+    def fingerprint(self) -> dict:
+        """What identifies this input for ``--resume``: the kind, the number of frames, the
+        input size and a digest of every frame's name, timestamp and file size (of the video
+        file for a video). Reads no pixels."""
+        import hashlib
+        import json
+
+        def size(p: Optional[Path]) -> int:
+            try:
+                return int(p.stat().st_size) if p is not None else -1
+            except OSError:
+                return -1
+
+        items = [[fr.name, round(float(fr.timestamp), 6), size(fr.path), fr.video_index] for fr in self.frames]
+        extra = size(self.root) if self.kind == "video" else None
+        blob = json.dumps([self.kind, list(self.original_size), extra, items]).encode()
+        return {"kind": self.kind, "num_frames": len(self.frames), "size": list(self.original_size),
+                "digest": hashlib.sha1(blob).hexdigest()}
+
     def load(self, frame: Frame | int) -> np.ndarray:
         """Float32 RGB [H, W, 3] in [0, 1] at the working resolution ``size``."""
         fr = self.frames[frame] if isinstance(frame, (int, np.integer)) else frame
@@ -110,11 +129,13 @@ class FrameSource:
         return load_image(fr.path, size=self.size)
 
     def load_original(self, frame: Frame | int) -> np.ndarray:
-        """Uint8 RGB [H, W, 3] at the input resolution (EXIF orientation applied)."""
+        """Uint8 RGB [H, W, 3] at the input resolution ``original_size`` (EXIF orientation
+        applied; a frame of another size, ``allow_mixed_sizes``, resized to it as :meth:`load`
+        does), the pixels the exported camera describes."""
         fr = self.frames[frame] if isinstance(frame, (int, np.integer)) else frame
         if self.kind == "video":
             return self._video.read(fr.video_index)
-        return read_image_rgb8(fr.path)
+        return resize_image(read_image_rgb8(fr.path), self.original_size)
 
     def iter_images(self, frames: Optional[Sequence[Frame]] = None) -> Iterator[tuple[Frame, np.ndarray]]:
         """Lazily yield ``(frame, image)`` for ``frames`` (default: all), in order."""
@@ -202,7 +223,10 @@ def read_frames(input_path, settings: Optional[InputSettings] = None) -> FrameSo
 # Image folders and TUM sequences
 # ---------------------------------------------------------------------------
 def _read_folder(folder: Path, settings: InputSettings) -> FrameSource:
-    entries = sorted(folder.iterdir(), key=lambda p: natural_key(p.name))
+    try:
+        entries = sorted(folder.iterdir(), key=lambda p: natural_key(p.name))
+    except OSError as e:
+        raise InputError(f"cannot read the input folder {folder}: {e.strerror}") from e
     files = [p for p in entries if p.is_file() and not p.name.startswith(".")]
     images = [p for p in files if is_image_file(p)]
     others = [p for p in files if not is_image_file(p)]

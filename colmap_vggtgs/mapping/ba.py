@@ -8,6 +8,16 @@ One window prior in, one :class:`~colmap_vggtgs.types.SubmapResult` out:
    per-frame affine exposure ``I' = exp(a) I + b`` applied to the observed image, and the
    shared camera (log focal, additive principal point, bounded ``k_j = s_k tanh(rho)``,
    ``p_j = s_p tanh(rho)``), each with its own learning rate;
+
+   The exposures leave one affine gauge free (a map ``c' = g c + h`` renders as well with every
+   frame's exposure moved to match), so they are anchored: ``a`` and ``b`` have zero mean over the
+   window (the window's mean exposure is the identity), and the map reproduces the photos as they
+   are on average. Unanchored, all exposures drifted dark together on real footage (gains
+   0.57-0.66, offsets down to -0.25: a dark target is a cheap fit of the pixels the Gaussians
+   cover only partly, over the black background) and the map followed them, exported at half
+   the photos' brightness with few opaque Gaussians (issue 33). Holding one frame at
+   ``a = b = 0`` (``ba.exposure_stabilized``) did not hold the others: they drifted together
+   and that frame's photo was fitted worst (TUM fr3 office, ``examples/colour_fidelity.py``).
 3. objective ``L_rgb + lambda_depth L_depth + lambda_iso L_iso`` (:mod:`.losses`);
 4. periodic clone / split / prune (:mod:`.densify`);
 5. after the last iteration: the expected depth of every frame and, per Gaussian, the number
@@ -211,7 +221,7 @@ class SubmapBA:
         if self.settings.exposure_stabilized:
             z = torch.zeros(1, device=self.device)
             return torch.cat([z, self.exp_a]), torch.cat([z, self.exp_b])
-        return self.exp_a, self.exp_b
+        return self.exp_a, self.exp_b  # zero mean over the window: _anchor_exposure
 
     def camera(self):
         """The current calibration as a Camera; frozen groups keep the prior's exact values
@@ -299,6 +309,7 @@ class SubmapBA:
             self.stats.accumulate(out.means2d.grad, out.radii, self.W, self.H)
         before = self._anchor_state()
         self.optimizer.step()
+        self._anchor_exposure()
         self._follow_anchors(before)
         if s.densify_every > 0 and s.densify_from <= it <= s.densify_until and it % s.densify_every == 0:
             if not self._params_finite():  # densification must not copy a non-finite Gaussian
@@ -315,6 +326,19 @@ class SubmapBA:
                                         "(check the prior depth and the prune_opacity setting)")
         self._record(terms)
         return terms
+
+    @torch.no_grad()
+    def _anchor_exposure(self) -> None:
+        """Take the mean off the exposures after each step (the window's mean exposure is the
+        identity: see the module docstring). On the values after the step, not on the gradient:
+        AdamW normalises each frame's step, so a gradient with its common part removed turns the
+        frames' small differences into full-size steps (relative exposures 3-6x noisier on a
+        synthetic window without exposure changes, and a failed window's frames tracked worse),
+        while the free steps with their common part removed after change nothing but the gauge."""
+        if self.settings.exposure_stabilized or not self.settings.optimize_exposure or self.exp_a.numel() == 0:
+            return
+        self.exp_a.sub_(self.exp_a.mean())
+        self.exp_b.sub_(self.exp_b.mean())
 
     def check_final_state(self) -> None:
         """After the last iteration: undo a last step that left a non-finite parameter."""
@@ -433,6 +457,7 @@ class SubmapBA:
         g = self.gaussians().detach().to("cpu")
         g.observations = obs.cpu()
         a, b = self.exposure()
+        exposure = torch.stack([a, b], -1).detach().cpu().numpy().astype(np.float64)
         return SubmapResult(
             index=self.index,
             frame_indices=list(self.prior.frame_indices),
@@ -440,7 +465,7 @@ class SubmapBA:
             cam_from_world=self.cam_from_world().detach().cpu().numpy().astype(np.float64),
             camera=self.camera(),
             gaussians=g,
-            exposure=torch.stack([a, b], -1).detach().cpu().numpy().astype(np.float64),
+            exposure=exposure,
             depth=depth,
             prior_camera=self.prior.camera,
             loss_history=list(self.loss_history),

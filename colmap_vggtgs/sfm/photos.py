@@ -19,7 +19,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from ..config import SfMSettings
-from ..errors import FrontendError
+from ..errors import FrontendError, InputError
 from ..types import Frame
 from .calibrate import AdjustSettings, adjust_model
 from .model import SparseModel
@@ -75,8 +75,8 @@ def map_photos(frames: Sequence[Frame], source, settings: SfMSettings, work: Pat
 
     ``source``: the run's :class:`~colmap_vggtgs.io.FrameSource`; ``work``: an empty folder
     (the workspace stays there: database, images, logs). ``progress(done, total)``: called
-    after each of the five steps. Raises :class:`FrontendError` when fewer than
-    ``settings.min_registered`` of the photos register.
+    after each of the five steps. Raises :class:`InputError` when fewer than
+    ``settings.min_registered`` of the photos register in one model.
     """
     import pycolmap
 
@@ -115,16 +115,16 @@ def map_photos(frames: Sequence[Frame], source, settings: SfMSettings, work: Pat
         except Exception as e:  # pycolmap raises a plain RuntimeError when nothing registers
             raise FrontendError(f"COLMAP could not map the photos: {e}") from e
         step("mapping", 3)
-        if not models:
-            raise FrontendError(f"COLMAP registered none of the {len(order)} photos: too little overlap or "
-                                "texture between them")
+        if not models:  # the photos' fault, not the software's: a bad input (exit code 2)
+            raise InputError(f"COLMAP registered none of the {len(order)} photos: too little overlap, "
+                             "parallax or texture between them")
         ranked = sorted(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()), reverse=True)
         rec = ranked[0]
         others = [int(r.num_reg_images()) for r in ranked[1:]]
         n_reg = int(rec.num_reg_images())
         if n_reg < max(2, settings.min_registered * len(order)):
-            raise FrontendError(f"COLMAP registered only {n_reg} of {len(order)} photos in one model "
-                                f"(other models: {others or 'none'}): the photos overlap too little")
+            raise InputError(f"COLMAP registered only {n_reg} of {len(order)} photos in one model "
+                             f"(other models: {others or 'none'}): the photos overlap too little")
 
         tri_dir = work / "triangulated"
         tri_dir.mkdir(exist_ok=True)

@@ -236,8 +236,9 @@ def colmap_output_to(path: Path):
     """Send this process's stderr (file descriptor 2) to ``path`` while COLMAP works.
 
     COLMAP's mapper, triangulator and bundle adjuster print INFO lines through a glog that
-    ``pycolmap.logging.minloglevel`` does not reach. Afterwards COLMAP's errors are logged as
-    warnings, and anything else written meanwhile (a Python warning) goes to stderr again.
+    ``pycolmap.logging.minloglevel`` does not reach. Afterwards COLMAP's error lines are logged
+    (INFO: the caller turns what matters into its own error or warning), and anything else
+    written meanwhile (a Python warning) goes to stderr again.
     """
     sys.stderr.flush()
     saved = os.dup(2)
@@ -254,7 +255,7 @@ def colmap_output_to(path: Path):
         except OSError:
             lines = []
         for ln in [ln for ln in lines if ln.startswith(("E", "F")) and _GLOG_LINE.match(ln)][:5]:
-            log.warning("COLMAP: %s", ln.split("] ", 1)[-1])
+            log.info("COLMAP: %s", ln.split("] ", 1)[-1])
         other = [ln for ln in lines if ln.strip() and not _GLOG_LINE.match(ln)]
         if other:
             sys.stderr.write("\n".join(other) + "\n")
