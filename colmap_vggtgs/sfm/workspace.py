@@ -49,12 +49,13 @@ class Workspace:
 
 def make_workspace(root: Path, frames: Sequence[Frame], source, max_image_size: int = 0,
                    threads: int = 4) -> Workspace:
-    """Lay out ``root/images`` with the frames COLMAP will read.
+    """Lay out ``root/images`` with the frames COLMAP will read: a file stored upright at the
+    input size is linked, any other (EXIF-rotated, another size, a video frame) written as PNG.
 
     ``source``: a :class:`~colmap_vggtgs.io.FrameSource` (``load_original``, ``original_size``).
     ``max_image_size``: longest side of the images (0: the input resolution).
     """
-    from ..io.images import exif_orientation, resize_image, working_size
+    from ..io.images import exif_orientation, image_size, resize_image, working_size
 
     root = Path(root)
     image_dir = root / "images"
@@ -67,7 +68,7 @@ def make_workspace(root: Path, frames: Sequence[Frame], source, max_image_size: 
         dst = image_dir / names[int(f.index)]
         dst.parent.mkdir(parents=True, exist_ok=True)
         if (f.path is not None and (W, H) == (W0, H0) and exif_orientation(f.path) == 1
-                and Path(f.path).suffix.lower() in (".jpg", ".jpeg", ".png")):
+                and Path(f.path).suffix.lower() in (".jpg", ".jpeg", ".png") and image_size(f.path) == (W0, H0)):
             if dst.is_symlink() or dst.exists():
                 dst.unlink()
             os.symlink(Path(f.path).resolve(), dst)
