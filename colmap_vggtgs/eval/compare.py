@@ -337,8 +337,11 @@ def compare_with_colmap(out_dir: str | os.PathLike, images_dir: str | os.PathLik
                         gt: str | os.PathLike | None = None, gt_calib: str | os.PathLike | None = None, *,
                         gt_timestamps: str = "stamp", mapper: str = "incremental",
                         max_image_size: Optional[int] = None, num_threads: int = -1, keep_work: bool = True,
-                        write: bool = True) -> dict:
+                        write: bool = True, epipolar: bool = True) -> dict:
     """Compare the run in ``out_dir`` with COLMAP SfM on the same frames (see module docstring).
+
+    ``epipolar``: also fit independent SIFT matches (each image with its next 3) to both models
+    (Sampson distance, :mod:`colmap_vggtgs.eval.epipolar`): a check that needs no ground truth.
 
     ``images_dir`` defaults to ``OUT/images`` (then the input folder in ``OUT/run.json``);
     ``max_image_size`` defaults to the run's ``input.max_size``; ``gt_timestamps`` is how TUM
@@ -420,6 +423,12 @@ def compare_with_colmap(out_dir: str | os.PathLike, images_dir: str | os.PathLik
     if gt_poses is not None:
         result["poses_vs_gt"] = {"num_gt": len(gt_poses), "ours": pose_agreement(ours_poses, gt_poses),
                                  "colmap": pose_agreement(col_poses, gt_poses)}
+    if epipolar:  # without ground truth: independent matches against each model (eval/epipolar.py)
+        from .epipolar import epipolar_check, match_sequence
+
+        matches = match_sequence(images_dir, names)
+        result["epipolar"] = {"neighbours": 3, "ours": epipolar_check(ours_rec, images_dir, matches=matches),
+                              "colmap": epipolar_check(rec, images_dir, matches=matches) if rec is not None else None}
     result["table"] = format_comparison(result)
     log.info("comparison with COLMAP:\n%s", result["table"])
     if write:
@@ -485,6 +494,14 @@ def format_comparison(r: dict) -> str:
             if e:
                 lines.append(f"calibration {who} vs GT: projection {_f(e['projection_px_mean'], '{:.3f}')} px mean, "
                              f"{_f(e['projection_px_max'], '{:.3f}')} max; ray {_f(e['ray_deg_mean'], '{:.4f}')} deg")
+    ep = r.get("epipolar")
+    if ep:
+        for who in ("ours", "colmap"):
+            e = ep.get(who)
+            if e and e.get("matches"):
+                lines.append(f"GT-free, {who}: {e['matches']} independent SIFT matches (each image with its next "
+                             f"{ep['neighbours']}): Sampson distance median {e['median_px']:.3f} px, "
+                             f"{100 * e['within_1px']:.1f} % within 1 px")
     pg = r.get("poses_vs_gt")
     if pg:
         for who in ("ours", "colmap"):
