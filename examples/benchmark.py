@@ -40,7 +40,6 @@ import json
 import logging
 import os
 import platform
-import re
 import shutil
 import subprocess
 import sys
@@ -158,17 +157,10 @@ def score(poses: dict[str, np.ndarray], camera, ds: DataSet, name_stamps: dict[s
     return out
 
 
-def model_poses(rec) -> tuple[dict[str, np.ndarray], object]:
-    from colmap_vggtgs.camera import Camera
+def model_poses(rec):
+    from colmap_vggtgs.eval.epipolar import model_poses_and_camera
 
-    poses = {}
-    for im in rec.images.values():
-        if im.has_pose:
-            T = np.eye(4)
-            T[:3, :4] = im.cam_from_world().matrix()
-            poses[im.name] = T
-    cam = next(iter(rec.cameras.values()))
-    return poses, Camera.from_colmap(cam.model.name, int(cam.width), int(cam.height), list(cam.params))
+    return model_poses_and_camera(rec)
 
 
 def input_stamps(images: Path) -> dict[str, float]:
@@ -301,7 +293,7 @@ def write_docs(path: Path, results: list[dict]) -> None:
     head, rest = text.split(begin, 1)
     table, tail = rest.split(end, 1)
     lines = [ln for ln in table.strip().splitlines() if ln.strip()]
-    header, sep, body = lines[0], lines[1], lines[2:]
+    sep, body = lines[1], lines[2:]
     new = dict(doc_rows(results))
 
     def key(row: str) -> str:

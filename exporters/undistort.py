@@ -45,6 +45,7 @@ from typing import Iterable, Optional
 
 from colmap_vggtgs.errors import ExportError
 from colmap_vggtgs.io.atomic import staging
+from colmap_vggtgs.sfm.workspace import quiet_colmap
 
 log = logging.getLogger(__name__)
 
@@ -130,22 +131,6 @@ def check_image_sizes(rec, image_dir: Path) -> None:
                               f"{cam.width}x{cam.height}")
 
 
-@contextlib.contextmanager
-def _quiet_colmap():
-    """COLMAP's per-image log lines at errors only (unless COLMAP_VGGTGS_COLMAP_LOG is set).
-
-    COLMAP's log level is the process's: in the background writer it holds until the writer ends."""
-    import pycolmap
-
-    old_level = pycolmap.logging.minloglevel
-    if not os.environ.get("COLMAP_VGGTGS_COLMAP_LOG"):
-        pycolmap.logging.minloglevel = 2
-    try:
-        yield
-    finally:
-        pycolmap.logging.minloglevel = old_level
-
-
 def _undistort(output: Path, model_dir: Path, image_dir: Path, final: Path, max_image_size: int,
                image_names: Optional[list[str]] = None, cancel=None) -> None:
     """One ``pycolmap.undistort_images`` call; I/O failures become ExportError naming ``final``."""
@@ -205,7 +190,7 @@ def write_undistorted(out_dir: str | os.PathLike, *, model_dir: str | os.PathLik
     check_image_sizes(pycolmap.Reconstruction(str(model_dir)), image_dir)
     final = out_dir / "undistorted"
     with staging(final, directory=True) as tmp:
-        with _quiet_colmap():
+        with quiet_colmap():
             _undistort(tmp, model_dir, image_dir, final, max_image_size)
         sparse = tmp / "sparse"
         files = _model_files(sparse, final)
@@ -290,7 +275,7 @@ class UndistortedWriter:
 
     def _write(self, frames_model) -> Path:
         final = self.final
-        with staging(final, directory=True) as tmp, _quiet_colmap():
+        with staging(final, directory=True) as tmp, quiet_colmap():
             cameras_dir = tmp / ".frames-model"
             cameras_dir.mkdir()
             try:

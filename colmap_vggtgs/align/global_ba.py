@@ -35,12 +35,9 @@ from __future__ import annotations
 
 import logging
 import os
-import re
-import sys
 import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
@@ -50,6 +47,7 @@ from ..camera import Camera, backproject_depth
 from ..camera_fit import refit_camera
 from ..config import GlobalBASettings
 from ..geometry import Sim3, rotation_angle_deg, rotation_between, se3_inverse
+from ..sfm.workspace import colmap_output_to, triangulation_options
 from ..tracking import keyframe_poses_from_submaps
 from ..types import SubmapResult
 
@@ -293,7 +291,7 @@ def _adjust(kf: dict[int, np.ndarray], frame_pairs: Sequence[tuple[int, int]], s
         model, params = camera.scaled(W, H).to_colmap("FULL_OPENCV")
     db_path = work / "database.db"
     stats: dict[str, Any] = {}
-    with _colmap_output_to(work / "colmap.log"):
+    with colmap_output_to(work / "colmap.log"):
         _register_images(pycolmap, db_path, [names[fi] for fi in order], model, W, H, params)
         reader = pycolmap.ImageReaderOptions()
         reader.existing_camera_id = 1
@@ -335,7 +333,8 @@ def _adjust(kf: dict[int, np.ndarray], frame_pairs: Sequence[tuple[int, int]], s
         tri_dir = work / "triangulated"
         tri_dir.mkdir()
         rec = pycolmap.triangulate_points(rec, db_path, image_dir, tri_dir, clear_points=True,
-                                          options=_triangulation_options(pycolmap, settings, True, nthreads))
+                                          options=triangulation_options(1 if settings.deterministic else nthreads, 0,
+                                                                               settings.initial_tolerance))
         if rec.num_points3D() == 0:
             raise RuntimeError("no point could be triangulated from the keyframe matches")
         stats["pairs"] = len(pairs)
@@ -372,7 +371,7 @@ def _adjust(kf: dict[int, np.ndarray], frame_pairs: Sequence[tuple[int, int]], s
                     del pending[fi]
             # re-triangulate with the adjusted poses: tracks that the first poses broke join up
             rec = pycolmap.triangulate_points(rec, db_path, image_dir, tri_dir, clear_points=True,
-                                              options=_triangulation_options(pycolmap, settings, False, nthreads))
+                                              options=triangulation_options(1 if settings.deterministic else nthreads))
             adjust_and_filter()
             log.debug("global BA round %d: %d points, reprojection error %.3f px", r + 1, rec.num_points3D(),
                       rec.compute_mean_reprojection_error())
@@ -444,40 +443,6 @@ def _register_by_absolute_pose(pycolmap, rec, db_path: Path, pending: dict, part
     return registered
 
 
-_ANSI = re.compile(r"\x1b\[[0-9;]*m")
-_GLOG_LINE = re.compile(r"^[IWEF]\d{8} ")
-
-
-@contextmanager
-def _colmap_output_to(path: Path):
-    """Send this process's stderr (file descriptor 2) to ``path`` while COLMAP works.
-
-    The point triangulator and bundle adjuster print their INFO lines through a glog that
-    ``pycolmap.logging.minloglevel`` does not reach (pycolmap 4.2: some 1500 lines a run).
-    Afterwards COLMAP's errors go to the log, and anything else written meanwhile (a Python
-    warning) is written to stderr again.
-    """
-    sys.stderr.flush()
-    saved = os.dup(2)
-    try:
-        with open(path, "wb") as f:
-            os.dup2(f.fileno(), 2)
-        yield
-    finally:
-        sys.stderr.flush()
-        os.dup2(saved, 2)
-        os.close(saved)
-        try:
-            lines = [_ANSI.sub("", ln) for ln in Path(path).read_text(errors="replace").splitlines()]
-        except OSError:
-            lines = []
-        for ln in [ln for ln in lines if ln.startswith(("E", "F")) and _GLOG_LINE.match(ln)][:5]:
-            log.warning("COLMAP: %s", ln.split("] ", 1)[-1])
-        other = [ln for ln in lines if ln.strip() and not _GLOG_LINE.match(ln)]
-        if other:
-            sys.stderr.write("\n".join(other) + "\n")
-
-
 def _register_images(pycolmap, db_path: Path, names: list[str], model: str, width: int, height: int,
                      params: Sequence[float]) -> None:
     """A database holding the camera and the images, ids in ``names`` order: COLMAP's threaded
@@ -497,24 +462,3 @@ def _register_images(pycolmap, db_path: Path, names: list[str], model: str, widt
             db.write_frame(frame, use_frame_id=True)
     finally:
         db.close()
-
-
-def _triangulation_options(pycolmap, settings: GlobalBASettings, loose: bool, threads: int):
-    """COLMAP's triangulation options; ``loose`` widens the track thresholds for the first
-    pass, where the poses are the pose graph's (a few pixels off), so that tracks are not cut."""
-    opts = pycolmap.IncrementalPipelineOptions()
-    opts.num_threads = 1 if settings.deterministic else int(threads)
-    opts.random_seed = opts.mapper.random_seed = opts.triangulation.random_seed = 0
-    # COLMAP skips cameras with a distortion coefficient beyond 1 as bogus; the run's calibration
-    # is the Gaussian BA's (real lenses reach that: TUM fr1's factory k3 is 1.16)
-    opts.max_extra_param = opts.mapper.max_extra_param = opts.triangulation.max_extra_param = 1e3
-    if loose:
-        t = opts.triangulation
-        f = float(settings.initial_tolerance)
-        t.create_max_angle_error *= f
-        t.continue_max_angle_error *= f
-        t.merge_max_reproj_error *= f
-        t.complete_max_reproj_error *= f
-        t.max_transitivity = 3
-        t.complete_max_transitivity = 10
-    return opts

@@ -123,13 +123,14 @@ def summarize(errors: np.ndarray) -> dict:
 
 def epipolar_check(rec, image_dir: Path, neighbours: int = 3, matches: Optional[list[PairMatches]] = None) -> dict:
     """:func:`summarize` of ``rec``'s (a pycolmap Reconstruction) fit to independent matches."""
-    poses, camera = _poses_and_camera(rec)
+    poses, camera = model_poses_and_camera(rec)
     if matches is None:
         matches = match_sequence(image_dir, sorted(poses), neighbours)
     return summarize(sampson_errors(matches, poses, camera))
 
 
-def _poses_and_camera(rec) -> tuple[dict[str, np.ndarray], Camera]:
+def model_poses_and_camera(rec) -> tuple[dict[str, np.ndarray], Camera]:
+    """{image name: cam_from_world [4, 4]} of a reconstruction's posed images, and its first camera."""
     poses = {}
     for im in rec.images.values():
         if im.has_pose:

@@ -55,7 +55,6 @@ import tempfile
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Optional
 
@@ -66,6 +65,7 @@ from scipy.optimize import minimize_scalar
 from ..camera import Camera
 from ..config import FrontendSettings
 from ..errors import FrontendError
+from ..sfm.workspace import quiet_colmap
 from ..types import Frame, WindowPrior
 from .base import Frontend, build_prior, check_window
 
@@ -135,29 +135,6 @@ class _FocalBoard:
             self._cond.notify_all()
 
 
-_LOG_LOCK = threading.Lock()
-_LOG_STATE = {"users": 0, "saved": 0}
-
-
-@contextmanager
-def _quiet_colmap(pycolmap):
-    """COLMAP's own (glog) progress lines are very chatty: errors only while any window runs,
-    unless COLMAP_VGGTGS_COLMAP_LOG is set (reference-counted: windows run concurrently)."""
-    if os.environ.get("COLMAP_VGGTGS_COLMAP_LOG"):
-        yield
-        return
-    with _LOG_LOCK:
-        if _LOG_STATE["users"] == 0:
-            _LOG_STATE["saved"] = pycolmap.logging.minloglevel
-            pycolmap.logging.minloglevel = 2
-        _LOG_STATE["users"] += 1
-    try:
-        yield
-    finally:
-        with _LOG_LOCK:
-            _LOG_STATE["users"] -= 1
-            if _LOG_STATE["users"] == 0:
-                pycolmap.logging.minloglevel = _LOG_STATE["saved"]
 
 
 class ColmapFrontend(Frontend):
@@ -283,7 +260,7 @@ class ColmapFrontend(Frontend):
     def _run(self, frames: list[Frame], images: np.ndarray, work: Path) -> WindowPrior:
         import pycolmap
 
-        with _quiet_colmap(pycolmap):
+        with quiet_colmap():
             return self._run_colmap(pycolmap, frames, images, work)
 
     def _run_colmap(self, pycolmap, frames: list[Frame], images: np.ndarray, work: Path) -> WindowPrior:

@@ -29,7 +29,7 @@ from ..types import Frame
 from .calibrate import AdjustSettings, adjust_model
 from .model import SparseModel
 from .workspace import (Workspace, colmap_output_to, cpu_threads, extract_features, init_database, make_workspace,
-                        match_pairs, sync_database_cameras)
+                        match_pairs, sync_database_cameras, triangulation_options)
 
 log = logging.getLogger(__name__)
 
@@ -96,7 +96,7 @@ def adjust_sequence(frames: Sequence[Frame], source, keyframe_poses: dict[int, n
         tri_dir = Path(work) / "triangulated"
         tri_dir.mkdir(exist_ok=True)
         rec = pycolmap.triangulate_points(rec, ws.db_path, ws.image_dir, tri_dir, clear_points=True,
-                                          options=_triangulation(settings, threads, loose=True))
+                                          options=triangulation_options(threads, settings.seed, settings.initial_tolerance))
         if rec.num_points3D() == 0:
             raise RuntimeError("no point could be triangulated from the keyframe matches")
         initial_error = float(rec.compute_mean_reprojection_error())
@@ -104,7 +104,7 @@ def adjust_sequence(frames: Sequence[Frame], source, keyframe_poses: dict[int, n
         def retriangulate(r):
             sync_database_cameras(ws, r)
             return pycolmap.triangulate_points(r, ws.db_path, ws.image_dir, tri_dir, clear_points=False,
-                                               options=_triangulation(settings, threads, loose=False))
+                                               options=triangulation_options(threads, settings.seed))
 
         rec, keyframe_report = adjust_model(rec, settings.adjust, retriangulate=retriangulate)
         lap("keyframes")
@@ -156,7 +156,7 @@ def triangulate_sequence(frames: Sequence[Frame], source, cam_from_world: dict[i
         tri_dir = Path(work) / "triangulated"
         tri_dir.mkdir(exist_ok=True)
         rec = pycolmap.triangulate_points(rec, ws.db_path, ws.image_dir, tri_dir, clear_points=True,
-                                          options=_triangulation(settings, threads, loose=False))
+                                          options=triangulation_options(threads, settings.seed))
         if rec.num_points3D() == 0:
             raise RuntimeError("no point could be triangulated from the frames' matches")
         pycolmap.ObservationManager(rec).filter_all_points3D(settings.adjust.filter_max_reprojection_error,
@@ -196,28 +196,6 @@ def _posed_reconstruction(ws: Workspace, poses: dict[int, np.ndarray], camera: C
             rec.add_image_with_trivial_frame(pycolmap.Image(name=im.name, camera_id=1, image_id=im.image_id),
                                              pycolmap.Rigid3d(np.ascontiguousarray(poses[fi][:3, :4])))
     return rec
-
-
-def _triangulation(settings: SequenceAdjustSettings, threads: int, loose: bool):
-    """COLMAP's triangulation options; ``loose`` widens the track thresholds for the first pass,
-    where the poses are the SLAM stages' (a few pixels off), so that tracks are not cut."""
-    import pycolmap
-
-    opts = pycolmap.IncrementalPipelineOptions()
-    opts.num_threads = int(threads)
-    opts.random_seed = opts.mapper.random_seed = opts.triangulation.random_seed = int(settings.seed)
-    # COLMAP skips cameras with a distortion coefficient beyond 1 as bogus; real lenses reach it
-    opts.max_extra_param = opts.mapper.max_extra_param = opts.triangulation.max_extra_param = 1e3
-    if loose:
-        t = opts.triangulation
-        f = float(settings.initial_tolerance)
-        t.create_max_angle_error *= f
-        t.continue_max_angle_error *= f
-        t.merge_max_reproj_error *= f
-        t.complete_max_reproj_error *= f
-        t.max_transitivity = 3
-        t.complete_max_transitivity = 10
-    return opts
 
 
 def _register(pycolmap, rec, ws: Workspace, others: dict[int, np.ndarray], pairs, keyframe_poses,

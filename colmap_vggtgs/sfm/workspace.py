@@ -13,6 +13,7 @@ import logging
 import os
 import re
 import sys
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -213,19 +214,32 @@ def verified_pair_counts(ws: Workspace) -> dict[tuple[int, int], int]:
     return out
 
 
+_LOG_LOCK = threading.Lock()
+_LOG_STATE = {"users": 0, "saved": 0}
+
+
 @contextmanager
 def quiet_colmap():
-    """COLMAP's log lines at errors only while the block runs (unless COLMAP_VGGTGS_COLMAP_LOG is
-    set); the level is the process's, so it holds for COLMAP work on other threads too."""
+    """COLMAP's log lines at errors only while any such block runs (unless COLMAP_VGGTGS_COLMAP_LOG
+    is set). The level is the process's: the blocks are reference-counted, as COLMAP work runs on
+    several threads at once (the frontend's windows, the undistortion)."""
     import pycolmap
 
-    old = pycolmap.logging.minloglevel
-    if not os.environ.get("COLMAP_VGGTGS_COLMAP_LOG"):
-        pycolmap.logging.minloglevel = 2
+    if os.environ.get("COLMAP_VGGTGS_COLMAP_LOG"):
+        yield
+        return
+    with _LOG_LOCK:
+        if _LOG_STATE["users"] == 0:
+            _LOG_STATE["saved"] = pycolmap.logging.minloglevel
+            pycolmap.logging.minloglevel = 2
+        _LOG_STATE["users"] += 1
     try:
         yield
     finally:
-        pycolmap.logging.minloglevel = old
+        with _LOG_LOCK:
+            _LOG_STATE["users"] -= 1
+            if _LOG_STATE["users"] == 0:
+                pycolmap.logging.minloglevel = _LOG_STATE["saved"]
 
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
@@ -243,6 +257,7 @@ def colmap_output_to(path: Path):
     """
     sys.stderr.flush()
     saved = os.dup(2)
+    start = Path(path).stat().st_size if Path(path).exists() else 0  # read back this block's lines only
     try:
         with open(path, "ab") as f:
             os.dup2(f.fileno(), 2)
@@ -252,7 +267,9 @@ def colmap_output_to(path: Path):
         os.dup2(saved, 2)
         os.close(saved)
         try:
-            lines = [_ANSI.sub("", ln) for ln in Path(path).read_text(errors="replace").splitlines()]
+            with open(path, "rb") as f:
+                f.seek(start)
+                lines = [_ANSI.sub("", ln) for ln in f.read().decode(errors="replace").splitlines()]
         except OSError:
             lines = []
         for ln in [ln for ln in lines if ln.startswith(("E", "F")) and _GLOG_LINE.match(ln)][:5]:
@@ -260,6 +277,29 @@ def colmap_output_to(path: Path):
         other = [ln for ln in lines if ln.strip() and not _GLOG_LINE.match(ln)]
         if other:
             sys.stderr.write("\n".join(other) + "\n")
+
+
+def triangulation_options(threads: int, seed: int = 0, tolerance: float = 1.0):
+    """COLMAP's triangulation options for posed images; ``tolerance`` > 1 widens the track
+    thresholds (a first pass over poses a few pixels off, so that tracks are not cut)."""
+    import pycolmap
+
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.num_threads = int(threads)
+    opts.random_seed = opts.mapper.random_seed = opts.triangulation.random_seed = int(seed)
+    # COLMAP skips cameras with a distortion coefficient beyond 1 as bogus; real lenses reach it
+    # (TUM fr1's factory k3 is 1.16)
+    opts.max_extra_param = opts.mapper.max_extra_param = opts.triangulation.max_extra_param = 1e3
+    if tolerance != 1.0:
+        t = opts.triangulation
+        f = float(tolerance)
+        t.create_max_angle_error *= f
+        t.continue_max_angle_error *= f
+        t.merge_max_reproj_error *= f
+        t.complete_max_reproj_error *= f
+        t.max_transitivity = 3
+        t.complete_max_transitivity = 10
+    return opts
 
 
 def cpu_threads() -> int:
