@@ -288,12 +288,12 @@ def write_docs(path: Path, results: list[dict]) -> None:
     begin, end = "<!-- benchmark:begin -->", "<!-- benchmark:end -->"
     text = path.read_text() if path.exists() else ""
     if begin not in text:
-        text = (text.rstrip() + "\n\n" if text else "# Benchmarks\n\n") + \
-            f"{begin}\n{DOC_HEADER}\n|{'---|' * DOC_HEADER.count(' | ') + '---|'}\n{end}\n"
+        text = (text.rstrip() + "\n\n" if text else "# Benchmarks\n\n") + f"{begin}\n{end}\n"
     head, rest = text.split(begin, 1)
     table, tail = rest.split(end, 1)
     lines = [ln for ln in table.strip().splitlines() if ln.strip()]
-    sep, body = lines[1], lines[2:]
+    sep = "|" + "---|" * (DOC_HEADER.count(" | ") + 1)
+    body = lines[2:] if len(lines) >= 2 else []
     new = dict(doc_rows(results))
 
     def key(row: str) -> str:
@@ -301,8 +301,8 @@ def write_docs(path: Path, results: list[dict]) -> None:
         model = cells[9].split(",")[0].strip() if len(cells) > 9 else ""
         return f"{cells[0]}|{cells[3].strip('`')}|{cells[2]}|{model}"
 
-    kept = [ln for ln in body if key(ln) not in new]
-    out = [DOC_HEADER, sep] + kept + list(new.values())
+    rows = [new.pop(key(ln), ln) for ln in body]  # a row measured again is replaced where it stands
+    out = [DOC_HEADER, sep] + rows + list(new.values())
     path.write_text(head + begin + "\n" + "\n".join(out) + "\n" + end + tail)
 
 
